@@ -1,0 +1,1 @@
+"""ALOHA bimanual MuJoCo scenes (transfer cube, insertion) on gym-aloha's MJCF, and their scripted experts."""

@@ -1,0 +1,48 @@
+"""The `lerobot-dagger` console script: a thin dispatcher over subcommands that live in the library.
+
+Each subcommand is `module:function`, imported only when it runs (so `--help` stays fast). The function parses
+its own arguments (draccus via `lerobot.configs.parser.wrap()` for config-driven commands, argparse for the small
+inspection commands) from `sys.argv`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+#: name → (module:function, one-line help). One line here per subcommand.
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "rollout": ("lerobot_dagger.rollout:main", "Roll out both scenes for a few steps and save PNG frames"),
+}
+
+
+def _usage() -> str:
+    width = max(map(len, SUBCOMMANDS))
+    lines = ["usage: lerobot-dagger <command> [options]", "", "commands:"]
+    lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in SUBCOMMANDS.items()]
+    lines += ["", "Run `lerobot-dagger <command> --help` for the options of a command."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in SUBCOMMANDS:
+        import difflib
+
+        hint = difflib.get_close_matches(name, SUBCOMMANDS, n=1)
+        print(f"lerobot-dagger: unknown command {name!r}" + (f" (did you mean {hint[0]!r}?)" if hint else ""), file=sys.stderr)
+        print(_usage(), file=sys.stderr)
+        return 2
+    module, func = SUBCOMMANDS[name][0].split(":")
+    # Subcommands parse sys.argv themselves (draccus' parser.wrap reads it), so present them their own argv.
+    sys.argv = [f"lerobot-dagger {name}", *rest]
+    result = getattr(importlib.import_module(module), func)()
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,149 @@
+"""The per-frame schema of lerobot-dagger datasets: LeRobot feature specs, enums and pure observation mapping.
+
+Every DAgger dataset holds, per frame (besides LeRobot's default `timestamp`, `frame_index`, ... columns):
+
+| key                    | dtype   | shape  | meaning                                                              |
+|------------------------|---------|--------|----------------------------------------------------------------------|
+| observation.state      | float32 | (14,)  | joint state (`agent_pos`)                                            |
+| observation.velocity   | float32 | (14,)  | joint velocity (`agent_vel`), only if recorded                       |
+| observation.environment_state | float32 | (7,)/(14,) | object poses, only if recorded                            |
+| observation.images.<c> | video   | (H,W,3)| camera `c`, only if recorded                                         |
+| action                 | float32 | (14,)  | the training label: expert/human action where given, else executed  |
+| intervention           | bool    | (1,)   | True where the expert/human was in control (LeRobot's own name/spec) |
+| control_source         | int64   | (1,)   | `ControlSource` of the executed action                               |
+| expert_labeled         | bool    | (1,)   | `action` is an expert label (also when the policy acted, β-DAgger)   |
+| policy_action          | float32 | (14,)  | what the learner proposed (NaN where no learner ran, e.g. demos)     |
+| expert_action          | float32 | (14,)  | what the expert said (NaN where the expert was not asked)            |
+| executed_action        | float32 | (14,)  | what was sent to the robot                                           |
+| gate_score             | float32 | (1,)   | the strategy's gate signal (NaN if the strategy has none)            |
+| segment                | int64   | (1,)   | `Segment` (none / recovery / correction)                             |
+| dagger_round           | int64   | (1,)   | round index (0 = initial demonstrations), constant per episode       |
+
+The custom keys deliberately avoid the `observation.*` / `action*` prefixes: LeRobot classifies features by
+prefix, and these must never become policy inputs or outputs.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+import numpy as np
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+
+OBS_VELOCITY = "observation.velocity"
+
+INTERVENTION = "intervention"  # exactly as lerobot-rollout --strategy.type=dagger writes it
+CONTROL_SOURCE = "control_source"
+EXPERT_LABELED = "expert_labeled"
+POLICY_ACTION = "policy_action"
+EXPERT_ACTION = "expert_action"
+EXECUTED_ACTION = "executed_action"
+GATE_SCORE = "gate_score"
+SEGMENT = "segment"
+DAGGER_ROUND = "dagger_round"
+
+ACTION_DIM = 14
+#: Names of the 14 action / joint-state dimensions (left arm then right arm), as gym-aloha's.
+MOTOR_NAMES = [
+    f"{arm}_{joint}"
+    for arm in ("left", "right")
+    for joint in ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
+]
+
+
+class ControlSource(IntEnum):
+    """Who produced the executed action of a frame."""
+
+    POLICY = 0
+    EXPERT = 1
+    HUMAN = 2
+    #: The expert acted because a β-mixing coin flip chose it (β-DAgger), not because it intervened.
+    BETA_EXPERT = 3
+
+
+class Segment(IntEnum):
+    """Where a frame lies relative to an intervention, where the strategy knows it."""
+
+    NONE = 0
+    #: The expert has taken over and is bringing the state back on track.
+    RECOVERY = 1
+    #: The expert is correcting the policy's behaviour (e.g. residual / compliant corrections).
+    CORRECTION = 2
+
+
+def _vector(dim: int, names: list[str] | None = None) -> dict:
+    return {"dtype": "float32", "shape": (dim,), "names": names}
+
+
+def _flag(dtype: str) -> dict:
+    return {"dtype": dtype, "shape": (1,), "names": None}
+
+
+def dagger_features() -> dict[str, dict]:
+    """LeRobot feature specs of the DAgger provenance columns (action included)."""
+    return {
+        ACTION: _vector(ACTION_DIM, list(MOTOR_NAMES)),
+        INTERVENTION: _flag("bool"),
+        CONTROL_SOURCE: _flag("int64"),
+        EXPERT_LABELED: _flag("bool"),
+        POLICY_ACTION: _vector(ACTION_DIM, list(MOTOR_NAMES)),
+        EXPERT_ACTION: _vector(ACTION_DIM, list(MOTOR_NAMES)),
+        EXECUTED_ACTION: _vector(ACTION_DIM, list(MOTOR_NAMES)),
+        GATE_SCORE: _flag("float32"),
+        SEGMENT: _flag("int64"),
+        DAGGER_ROUND: _flag("int64"),
+    }
+
+
+DAGGER_KEYS = tuple(k for k in dagger_features() if k != ACTION)
+
+
+def observation_features(
+    env_state_dim: int | None,
+    cameras: dict[str, tuple[int, int]] | None = None,
+    *,
+    velocity: bool = False,
+    use_videos: bool = True,
+) -> dict[str, dict]:
+    """LeRobot feature specs of the recorded observations.
+
+    Args:
+        env_state_dim: size of `observation.environment_state` (7 cube, 14 peg + socket); None to not record it.
+        cameras: camera name → (height, width) of recorded images.
+        velocity: also record `observation.velocity`.
+        use_videos: store images as video (True) or as PNG images inside the parquet files (False).
+    """
+    features = {OBS_STATE: _vector(ACTION_DIM, list(MOTOR_NAMES))}
+    if velocity:
+        features[OBS_VELOCITY] = _vector(ACTION_DIM, list(MOTOR_NAMES))
+    if env_state_dim:
+        features[OBS_ENV_STATE] = _vector(env_state_dim)
+    for cam, (h, w) in (cameras or {}).items():
+        features[f"{OBS_IMAGES}.{cam}"] = {
+            "dtype": "video" if use_videos else "image",
+            "shape": (h, w, 3),
+            "names": ["height", "width", "channels"],
+        }
+    return features
+
+
+def observation_to_frame(obs: dict, features: dict[str, dict]) -> dict[str, np.ndarray]:
+    """Map one env observation (gym-aloha keys) to the LeRobot frame keys present in `features`.
+
+    Pure: returns new arrays, never views of `obs`. Keys of `obs` not in `features` are ignored; a feature
+    missing from `obs` raises KeyError naming it.
+    """
+    pixels = obs.get("pixels", {}) if "pixels" in obs else {k: v for k, v in obs.items() if isinstance(v, np.ndarray) and v.ndim == 3}
+    sources = {OBS_STATE: "agent_pos", OBS_VELOCITY: "agent_vel", OBS_ENV_STATE: "environment_state"}
+    frame = {}
+    for key, spec in features.items():
+        if key in sources:
+            if sources[key] not in obs:
+                raise KeyError(f"Observation has no {sources[key]!r} for feature {key!r} (keys: {sorted(obs)})")
+            frame[key] = np.asarray(obs[sources[key]], dtype=np.float32).copy()
+        elif key.startswith(f"{OBS_IMAGES}."):
+            cam = key[len(OBS_IMAGES) + 1 :]
+            if cam not in pixels:
+                raise KeyError(f"Observation has no camera {cam!r} for feature {key!r} (cameras: {sorted(pixels)})")
+            frame[key] = np.asarray(pixels[cam], dtype=np.uint8).copy()
+    return frame

@@ -1,0 +1,1 @@
+"""LeRobot policy types of lerobot-dagger, installed as `lerobot_dagger.policies`."""
