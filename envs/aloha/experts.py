@@ -1,0 +1,563 @@
+"""Closed-loop, Markov scripted experts for the ALOHA scenes, in the learner's 14-D joint action space.
+
+An expert answers "what should the robot do *here*?" for any simulator state, including states the learner
+reached by its own mistakes. Each call:
+
+1. restores the `SimState` into the expert's own `MjData` (mj_setState + mj_forward) and reads the physical
+   situation: object poses, tool-point poses, finger openings and velocities, finger/object contacts;
+2. infers each arm's phase (`ArmPhase`) from that situation alone (no time index, no memory);
+3. computes tool-point targets from the *current* object poses, limits them to a few centimetres from where
+   the tools are now, and turns them into joint targets with mink differential IK (`ik.BimanualIK`);
+4. adds gravity feed-forward (the position actuators have no integral action, so a joint target equal to the
+   wanted pose would sag by qfrc_bias / kp).
+
+So the action is a function of the state only: the same state reached through two histories gets the same
+label, and after a drop, a bad grasp or a detour the expert re-plans from where things are.
+
+Options that make it a stand-in for a human operator (all off by default) act in `act()` only:
+`noise_std` (Gaussian action noise, DART-style), `delay_steps` (reaction delay: `act` returns the action for the
+state `delay_steps` calls ago; this one deliberately breaks the Markov property, call `reset()` between
+episodes) and `skill` < 1 (slower moves and a jittered, less precise target). `label()` returns the clean
+labels (a DAgger dataset should store those), except that `skill` also slows the clean labels down.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import mink
+import mujoco
+import numpy as np
+
+from lerobot_dagger.envs.aloha.env import ACTION_DIM, GRIPPER_INDICES, SimState, _STATE_SPEC
+from lerobot_dagger.envs.aloha.ik import ARM_QPOS, ARMS, BimanualIK
+from lerobot_dagger.envs.aloha.scene import load_model
+from lerobot_dagger.envs.aloha.tasks import get_task, normalize_gripper_position
+
+__all__ = ["ArmPhase", "Expert", "ExpertPhase", "InsertionExpert", "TransferCubeExpert", "make_expert"]
+
+# ------------------------------------------------------------------------------------------------ constants
+#: Gripper commands (normalized opening); the env clips them to its action space.
+OPEN, CLOSED = 1.0, 0.0
+#: Finger slide (m) above which the gripper counts as open enough to descend around an object.
+SLIDE_OPEN = 0.048
+#: Finger slide speed (m/s) below which a closing grip has settled.
+SLIDE_SETTLED = 0.02
+#: Max tool-point displacement (m) and rotation (rad) commanded per 50 Hz step at skill 1.
+#: sim-facts: limiting targets to ~1.5 cm/step avoided the instabilities of full jumps.
+MAX_STEP_POS = 0.015
+MAX_STEP_ROT = 0.08
+#: Tool within this distance (m) of its grasp point: close the gripper.
+GRASP_TOL = 0.012
+#: Height (m) above the object of the pre-grasp hover pose.
+HOVER = 0.08
+#: Tool-point target jitter (m) at skill 0; scaled by (1 - skill).
+SKILL_JITTER = 0.01
+#: Gripper pitch below horizontal for top grasps (rad), as in ACT's scripted policies.
+PICK_PITCH = np.deg2rad(60.0)
+
+
+def _rx(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _ry(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+#: Neutral gripper orientations (world-from-gripper): local x (the pointing direction) towards the middle of the
+#: table, local y (the closing direction) along ±world y, local z up.
+NEUTRAL_ROT = {"left": np.eye(3), "right": _rz(np.pi)}
+
+
+def _wrap(a: float, period: float) -> float:
+    """Wrap angle `a` into [-period/2, period/2)."""
+    return (a + period / 2) % period - period / 2
+
+
+def _yaw_about_up(rot: np.ndarray, period: float) -> float:
+    """Yaw (rad) of an object's horizontal axes, modulo its symmetry `period`, whichever of its axes is up."""
+    up = int(np.argmax(np.abs(rot[2])))
+    horizontal = rot[:, (up + 1) % 3]
+    return _wrap(float(np.arctan2(horizontal[1], horizontal[0])), period)
+
+
+def _limit_pose(
+    cur_pos: np.ndarray, cur_rot: np.ndarray, pos: np.ndarray, rot: np.ndarray, max_pos: float, max_rot: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Move from the current tool pose towards the target by at most (max_pos m, max_rot rad)."""
+    delta = pos - cur_pos
+    dist = float(np.linalg.norm(delta))
+    if dist > max_pos:
+        pos = cur_pos + delta * (max_pos / dist)
+    cur = mink.SO3.from_matrix(cur_rot)
+    err = (cur.inverse() @ mink.SO3.from_matrix(rot)).log()
+    ang = float(np.linalg.norm(err))
+    if ang > max_rot:
+        rot = (cur @ mink.SO3.exp(err * (max_rot / ang))).as_matrix()
+    return pos, rot
+
+
+class ArmPhase(enum.IntEnum):
+    """What one arm is doing, inferred from the physical state (see each expert's `_plan`).
+
+    IDLE: waits at a neutral pose (nothing to do yet).
+    REACH: moves to a hover pose above its object, gripper open.
+    DESCEND: moves straight down onto the grasp point (aligned above it, gripper open).
+    CLOSE: closes the gripper on the object (tool at the grasp point, or fingers already on it).
+    CARRY: carries the held object to its meeting pose.
+    HOLD: keeps the held object at its meeting pose (transfer: right arm while the left grasps;
+        insertion: left arm holding the socket, right arm with the peg in).
+    APPROACH: moves to a stand-off pose in line with the target (transfer: left arm beside the held cube;
+        insertion: right arm with the peg in line with the socket's opening).
+    ENGAGE: moves straight in along that line (left fingers around the cube; peg into the socket).
+    RELEASE: opens the gripper (transfer: right arm once the left arm holds the cube).
+    RETREAT: moves the open gripper away from the object.
+    """
+
+    IDLE = 0
+    REACH = 1
+    DESCEND = 2
+    CLOSE = 3
+    CARRY = 4
+    HOLD = 5
+    APPROACH = 6
+    ENGAGE = 7
+    RELEASE = 8
+    RETREAT = 9
+
+
+class ExpertPhase(NamedTuple):
+    """Phase of both arms."""
+
+    left: ArmPhase
+    right: ArmPhase
+
+
+@dataclass
+class _Plan:
+    """One arm's decision: phase, tool-point target (world, m / rotation matrix) and gripper command."""
+
+    phase: ArmPhase
+    pos: np.ndarray
+    rot: np.ndarray
+    gripper: float
+
+
+class Expert:
+    """Base class: state restore and validation, IK, action assembly, operator options.
+
+    Subclasses implement `_plan(readings) -> dict[arm, _Plan]` from the physical readings of the state.
+
+    Args:
+        task: task name of the states this expert labels.
+        noise_std: σ of Gaussian noise added by `act` to every action dimension (rad for joints, normalized
+            opening for grippers); 0 disables it.
+        delay_steps: `act` returns the action of the state seen that many calls earlier (0: none).
+        skill: in (0, 1]; scales the commanded speed and adds tool-target jitter of (1 - skill) * 1 cm in `act`.
+        seed: seed of the `np.random.Generator` that draws noise and jitter.
+    """
+
+    task_name: str = ""
+
+    def __init__(self, *, noise_std: float = 0.0, delay_steps: int = 0, skill: float = 1.0, seed: int | None = None):
+        if not (np.isfinite(noise_std) and noise_std >= 0):
+            raise ValueError(f"noise_std must be a finite value >= 0, got {noise_std!r}")
+        if isinstance(delay_steps, bool) or not isinstance(delay_steps, (int, np.integer)) or delay_steps < 0:
+            raise ValueError(f"delay_steps must be an integer >= 0, got {delay_steps!r}")
+        if not (np.isfinite(skill) and 0.0 < skill <= 1.0):
+            raise ValueError(f"skill must be in (0, 1], got {skill!r}")
+        self.noise_std = float(noise_std)
+        self.delay_steps = int(delay_steps)
+        self.skill = float(skill)
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self.task = get_task(self.task_name)
+        self.model = load_model(self.task_name)
+        self.data = mujoco.MjData(self.model)
+        self.ik = BimanualIK(self.model)
+        self._state_size = mujoco.mj_stateSize(self.model, _STATE_SPEC)
+        # The arm joints precede the objects' free joints, so their dof indices equal their qpos indices.
+        self._arm_dof = {arm: np.array([self.model.jnt_dofadr[j] for j in ARM_QPOS[arm]]) for arm in ARMS}
+        # Position actuator gains of the 6 arm joints (biasprm[1] = -kp), for gravity feed-forward.
+        self._kp = {"left": self.model.actuator_gainprm[0:6, 0].copy(), "right": self.model.actuator_gainprm[8:14, 0].copy()}
+        self._finger_geoms = {
+            arm: tuple(
+                mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"vx300s_{arm}/10_{side}_gripper_finger")
+                for side in ("left", "right")
+            )
+            for arm in ARMS
+        }
+        self._table_geom = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "table")
+        low, high = self._action_bounds()
+        self.action_low, self.action_high = low, high
+        self._queue: deque[np.ndarray] = deque()
+
+    # ------------------------------------------------------------------------------------------- public API
+    def act(self, state: SimState) -> np.ndarray:
+        """The operator's action (14,) for `state`, with this expert's noise, jitter and delay.
+
+        With the default options it equals `label([state])[0]` and is a pure function of `state`.
+        """
+        jitter = SKILL_JITTER * (1.0 - self.skill)
+        action = self._action(state, jitter=jitter)
+        if self.noise_std > 0:
+            action = action + self.rng.normal(0.0, self.noise_std, size=ACTION_DIM)
+        action = np.clip(action, self.action_low, self.action_high)
+        if self.delay_steps == 0:
+            return action
+        self._queue.append(action)
+        while len(self._queue) > self.delay_steps + 1:
+            self._queue.popleft()
+        # Until `delay_steps` actions are buffered, keep returning the oldest one (the operator has not reacted).
+        return self._queue[0].copy()
+
+    def label(self, states: Sequence[SimState]) -> np.ndarray:
+        """Clean expert labels (N, 14) for N states: no noise, jitter or delay; float64, inside the action space."""
+        if isinstance(states, SimState):
+            raise TypeError("label() expects a sequence of SimState; use act(state) for a single state")
+        states = list(states)
+        out = np.empty((len(states), ACTION_DIM))
+        for i, state in enumerate(states):
+            out[i] = np.clip(self._action(state, jitter=0.0), self.action_low, self.action_high)
+        return out
+
+    def phase(self, state: SimState) -> ExpertPhase:
+        """Both arms' phases in `state` (for gating and visualisation)."""
+        plans = self._plan(self._read(state))
+        return ExpertPhase(plans["left"].phase, plans["right"].phase)
+
+    def reset(self) -> None:
+        """Forget the delay buffer (call between episodes when `delay_steps` > 0); the generator is not reseeded."""
+        self._queue.clear()
+
+    # ------------------------------------------------------------------------------------------- internals
+    def _action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        # Same limits as AlohaEnv.action_space (as float64): arm joints from ctrlrange, grippers normalized.
+        cr = self.model.actuator_ctrlrange
+        low, high = np.empty(ACTION_DIM), np.empty(ACTION_DIM)
+        for arm, (a0, g) in enumerate(((0, 6), (8, 13))):
+            low[7 * arm : 7 * arm + 6], high[7 * arm : 7 * arm + 6] = cr[a0 : a0 + 6, 0], cr[a0 : a0 + 6, 1]
+            low[g], high[g] = normalize_gripper_position(cr[a0 + 6])
+        # float32 rounding of the env's Box could put a float64 bound just outside it: stay strictly inside.
+        return np.nextafter(low.astype(np.float32), np.inf).astype(np.float64), np.nextafter(
+            high.astype(np.float32), -np.inf
+        ).astype(np.float64)
+
+    def _restore(self, state: SimState) -> None:
+        if not isinstance(state, SimState):
+            raise TypeError(f"Expert expects a SimState from env.unwrapped.get_state(), got {type(state).__name__}")
+        if state.task != self.task_name:
+            raise ValueError(f"State is of task {state.task!r}, but this expert labels {self.task_name!r}")
+        physics = np.asarray(state.physics)
+        if physics.shape != (self._state_size,):
+            raise ValueError(
+                f"State physics vector has shape {physics.shape}, expected ({self._state_size},) for {self.task_name!r}"
+            )
+        if not np.all(np.isfinite(physics)):
+            raise ValueError("State physics vector has non-finite values")
+        mujoco.mj_setState(self.model, self.data, physics, _STATE_SPEC)
+        mujoco.mj_forward(self.model, self.data)
+
+    def _touching(self, geom_a: int, geoms_b: frozenset[int]) -> bool:
+        d = self.data
+        g1, g2 = d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon]
+        for a, b in zip(g1, g2, strict=True):
+            if (a == geom_a and b in geoms_b) or (b == geom_a and a in geoms_b):
+                return True
+        return False
+
+    def _arm_readings(self, arm: str, object_geoms: frozenset[int]) -> dict:
+        """Tool pose, finger slide / speed, and contacts of one arm with one object's geoms."""
+        pos, rot = self.ik.tool_pose(self.data, arm)
+        slide_idx = ARM_QPOS[arm][-1] + 1
+        touches = [self._touching(g, object_geoms) for g in self._finger_geoms[arm]]
+        return {
+            "pos": pos,
+            "rot": rot,
+            "slide": float(self.data.qpos[slide_idx]),
+            "slide_vel": float(self.data.qvel[slide_idx]),
+            "touch_any": any(touches),
+            "grasp": all(touches),
+        }
+
+    def _read(self, state: SimState) -> dict:
+        raise NotImplementedError
+
+    def _plan(self, r: dict) -> dict[str, _Plan]:
+        raise NotImplementedError
+
+    def _action(self, state: SimState, *, jitter: float) -> np.ndarray:
+        self._restore(state)
+        readings = self._read(state)
+        plans = self._plan(readings)
+        max_pos, max_rot = MAX_STEP_POS * self.skill, MAX_STEP_ROT * self.skill
+        targets = {}
+        for arm in ARMS:
+            plan, cur = plans[arm], readings[arm]
+            pos = plan.pos
+            if jitter > 0:
+                pos = pos + self.rng.normal(0.0, jitter, size=3)
+            targets[arm] = _limit_pose(cur["pos"], cur["rot"], pos, plan.rot, max_pos, max_rot)
+        q = self.ik.solve(self.data.qpos, targets)
+        action = np.empty(ACTION_DIM)
+        for i, arm in enumerate(ARMS):
+            # Gravity feed-forward: a position actuator holds q only if ctrl = q + qfrc_bias / kp.
+            bias = self.data.qfrc_bias[self._arm_dof[arm]]
+            action[7 * i : 7 * i + 6] = q[ARM_QPOS[arm]] + bias / self._kp[arm]
+            action[GRIPPER_INDICES[i]] = plans[arm].gripper
+        return action
+
+    # -------------------------------------------------------------------------------------- shared pieces
+    def _pick_plan(self, arm: str, tool: dict, grasp_pos: np.ndarray, rot: np.ndarray, hover: float = HOVER) -> _Plan:
+        """Top grasp of a free object at `grasp_pos` with orientation `rot`: reach, descend, close.
+
+        Markov rules: close when the tool is within GRASP_TOL of the grasp point (or both fingers already touch
+        the object); descend when the (open) tool is above the grasp point within 1 cm horizontally; otherwise
+        reach the hover pose, rising first when low so as not to sweep the object.
+        """
+        offset = tool["pos"] - grasp_pos
+        horizontal = float(np.linalg.norm(offset[:2]))
+        if tool["grasp"] or (np.linalg.norm(offset) < GRASP_TOL and tool["slide"] > SLIDE_OPEN - 0.01):
+            return _Plan(ArmPhase.CLOSE, grasp_pos, rot, CLOSED)
+        hover_pos = grasp_pos + np.array([0.0, 0.0, hover])
+        if horizontal < 0.01 and -0.005 < offset[2] < hover + 0.02 and tool["slide"] > SLIDE_OPEN:
+            return _Plan(ArmPhase.DESCEND, grasp_pos, rot, OPEN)
+        if offset[2] < 0.6 * hover and horizontal > 0.01:
+            # Low and off to the side (e.g. after a missed grasp): go up first.
+            up = np.array([tool["pos"][0], tool["pos"][1], grasp_pos[2] + hover])
+            return _Plan(ArmPhase.REACH, up, rot, OPEN)
+        return _Plan(ArmPhase.REACH, hover_pos, rot, OPEN)
+
+    @staticmethod
+    def _shift_plan(phase: ArmPhase, tool: dict, obj_pos: np.ndarray, obj_goal: np.ndarray, rot, gripper) -> _Plan:
+        """Move a held object to `obj_goal` by moving the tool by (goal - object)."""
+        return _Plan(phase, tool["pos"] + (obj_goal - obj_pos), rot, gripper)
+
+
+# ================================================================================================ transfer
+class TransferCubeExpert(Expert):
+    """Right arm picks the cube and brings it to the meeting point; left arm takes it; right arm lets go.
+
+    Phases (right arm / left arm):
+        cube free → right REACH / DESCEND / CLOSE, left IDLE;
+        right holds it away from the meeting point → right CARRY, left IDLE (waits in its stand-off pose);
+        right holds it at the meeting point → right HOLD, left APPROACH / ENGAGE / CLOSE;
+        left holds it → right RELEASE then RETREAT, left HOLD (keeps the cube at the meeting point).
+    """
+
+    task_name = "transfer_cube"
+    #: Where the cube is handed over (world, m), as ACT's scripted policy.
+    MEET = np.array([0.0, 0.5, 0.25])
+    #: Cube within this distance (m) of MEET counts as presented to the left arm.
+    MEET_TOL = 0.04
+    #: Left tool stand-off from the cube along -x (m) before moving in.
+    STANDOFF = 0.10
+    #: Right tool grasp point relative to the cube centre (m): slightly high so fingertips clear the table.
+    GRASP_DZ = 0.005
+    PICK_ROT = NEUTRAL_ROT["right"] @ _ry(PICK_PITCH)
+    #: Left arm rolled 90° about its pointing axis: fingers close along world z, on the cube's top/bottom.
+    LEFT_ROT = NEUTRAL_ROT["left"] @ _rx(np.pi / 2)
+
+    def __init__(self, **options):
+        super().__init__(**options)
+        self._box_geoms = frozenset([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "red_box")])
+        self._box_body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "box")
+
+    def _read(self, state):
+        d = self.data
+        box_id = next(iter(self._box_geoms))
+        return {
+            "box_pos": d.geom_xpos[box_id].copy(),
+            "box_rot": d.geom_xmat[box_id].reshape(3, 3).copy(),
+            "box_on_table": self._touching(self._table_geom, self._box_geoms),
+            "left": self._arm_readings("left", self._box_geoms),
+            "right": self._arm_readings("right", self._box_geoms),
+        }
+
+    def _plan(self, r):
+        box, left, right = r["box_pos"], r["left"], r["right"]
+        left_wait = _Plan(ArmPhase.IDLE, self.MEET - np.array([self.STANDOFF, 0, 0]), self.LEFT_ROT, OPEN)
+        right_rest = self.MEET + np.array([0.12, 0.0, 0.03])
+
+        if left["grasp"] and abs(left["slide_vel"]) < SLIDE_SETTLED:
+            # Handover done on the left side: left keeps the cube at the meeting point, right lets go and leaves.
+            l_plan = self._shift_plan(ArmPhase.HOLD, left, box, self.MEET, self.LEFT_ROT, CLOSED)
+            if right["touch_any"] and right["slide"] < SLIDE_OPEN:
+                r_plan = _Plan(ArmPhase.RELEASE, right["pos"], right["rot"], OPEN)
+            else:
+                r_plan = _Plan(ArmPhase.RETREAT, right_rest, self.PICK_ROT, OPEN)
+            return {"left": l_plan, "right": r_plan}
+
+        right_holds = right["grasp"] and (abs(right["slide_vel"]) < SLIDE_SETTLED or not r["box_on_table"])
+        if right_holds:
+            if np.linalg.norm(box - self.MEET) > self.MEET_TOL:
+                r_plan = self._shift_plan(ArmPhase.CARRY, right, box, self.MEET, self.PICK_ROT, CLOSED)
+                return {"left": left_wait, "right": r_plan}
+            r_plan = self._shift_plan(ArmPhase.HOLD, right, box, self.MEET, self.PICK_ROT, CLOSED)
+            return {"left": self._left_take(left, box), "right": r_plan}
+
+        if right["grasp"]:  # fingers on the cube, still closing
+            return {"left": left_wait, "right": _Plan(ArmPhase.CLOSE, right["pos"], right["rot"], CLOSED)}
+
+        # Cube free (on the table, dropped, or pushed): the right arm (re-)grasps it where it is, yaw-aligned.
+        yaw = _yaw_about_up(r["box_rot"], np.pi / 2)
+        rot = _rz(yaw) @ self.PICK_ROT
+        grasp = box + np.array([0.0, 0.0, self.GRASP_DZ])
+        r_plan = self._pick_plan("right", right, grasp, rot)
+        if left["touch_any"]:
+            # The left arm is in the way of a free cube (e.g. a failed handover): open and back off.
+            return {"left": _Plan(ArmPhase.RETREAT, left_wait.pos, self.LEFT_ROT, OPEN), "right": r_plan}
+        return {"left": left_wait, "right": r_plan}
+
+    def _left_take(self, left: dict, box: np.ndarray) -> _Plan:
+        """Left arm takes the cube presented at the meeting point: stand-off, move in along +x, close."""
+        offset = left["pos"] - box
+        lateral = float(np.linalg.norm(offset[1:]))
+        if left["grasp"] or (np.linalg.norm(offset) < GRASP_TOL and left["slide"] > SLIDE_OPEN - 0.01):
+            return _Plan(ArmPhase.CLOSE, box, self.LEFT_ROT, CLOSED)
+        if lateral < 0.01 and -self.STANDOFF - 0.02 < offset[0] < 0.01 and left["slide"] > SLIDE_OPEN:
+            return _Plan(ArmPhase.ENGAGE, box, self.LEFT_ROT, OPEN)
+        return _Plan(ArmPhase.APPROACH, box - np.array([self.STANDOFF, 0, 0]), self.LEFT_ROT, OPEN)
+
+
+# ================================================================================================ insertion
+class InsertionExpert(Expert):
+    """Left arm picks the socket, right arm the peg; both lift; the right arm inserts the peg into the socket.
+
+    Phases: each arm REACH / DESCEND / CLOSE on its object, then CARRY to its meeting pose. The left arm then
+    HOLDs the socket there. Once the socket is held in the air, the right arm APPROACHes a stand-off pose with
+    the peg in line with the socket's axis (aligning position and axis from the current poses of both), then
+    ENGAGEs along that axis until the peg touches the pin, and HOLDs.
+    """
+
+    task_name = "insertion"
+    #: Socket centre held by the left arm (world, m).
+    SOCKET_GOAL = np.array([-0.05, 0.5, 0.2])
+    #: Peg centre while waiting for the socket (world, m).
+    PEG_WAIT = np.array([0.15, 0.5, 0.2])
+    #: Peg centre offsets along the socket's axis (m): stand-off, and fully in (the peg's end reaches the pin
+    #: face at 0.10: 0.04 pin half-length + 0.06 peg half-length).
+    STANDOFF = 0.17
+    INSERTED = 0.085
+    #: Lateral peg-socket alignment (m) needed to move in.
+    ALIGN_TOL = 0.004
+    #: Grasp points along each object's axis (m) from its centre, towards the arm holding it, and heights.
+    GRASP_ALONG = 0.02
+    GRASP_DZ = 0.012
+    PICK_ROT = {arm: NEUTRAL_ROT[arm] @ _ry(PICK_PITCH) for arm in ARMS}
+
+    def __init__(self, **options):
+        super().__init__(**options)
+        gid = lambda name: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name)  # noqa: E731
+        self._peg_geoms = frozenset([gid("red_peg")])
+        self._socket_geoms = frozenset([gid(f"socket-{i}") for i in range(1, 5)] + [gid("pin")])
+        self._peg_body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "peg")
+        self._socket_body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "socket")
+
+    def _read(self, state):
+        d = self.data
+        return {
+            "peg_pos": d.xpos[self._peg_body].copy(),
+            "peg_rot": d.xmat[self._peg_body].reshape(3, 3).copy(),
+            "socket_pos": d.xpos[self._socket_body].copy(),
+            "socket_rot": d.xmat[self._socket_body].reshape(3, 3).copy(),
+            "peg_on_table": self._touching(self._table_geom, self._peg_geoms),
+            "socket_on_table": self._touching(self._table_geom, self._socket_geoms),
+            "left": self._arm_readings("left", self._socket_geoms),
+            "right": self._arm_readings("right", self._peg_geoms),
+        }
+
+    @staticmethod
+    def _axis_towards(rot: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """The object's long (local x) axis, signed to point along `direction`."""
+        axis = rot[:, 0]
+        return axis if axis @ direction >= 0 else -axis
+
+    def _pick(self, arm, tool, obj_pos, obj_rot, towards_x):
+        axis = self._axis_towards(obj_rot, np.array([towards_x, 0.0, 0.0]))
+        # The long axis lies horizontal when the object rests on the table; yaw the gripper to be square to it.
+        yaw = _wrap(float(np.arctan2(axis[1], axis[0])) - (0.0 if towards_x > 0 else np.pi), 2 * np.pi)
+        rot = _rz(yaw) @ self.PICK_ROT[arm]
+        grasp = obj_pos + self.GRASP_ALONG * axis + np.array([0.0, 0.0, self.GRASP_DZ])
+        return self._pick_plan(arm, tool, grasp, rot)
+
+    def _plan(self, r):
+        left, right = r["left"], r["right"]
+        peg, socket = r["peg_pos"], r["socket_pos"]
+
+        # ---- left arm: socket
+        left_holds = left["grasp"] and (abs(left["slide_vel"]) < SLIDE_SETTLED or not r["socket_on_table"])
+        if left_holds:
+            near = np.linalg.norm(socket - self.SOCKET_GOAL) < 0.03
+            phase = ArmPhase.HOLD if near else ArmPhase.CARRY
+            l_plan = self._shift_plan(phase, left, socket, self.SOCKET_GOAL, self.PICK_ROT["left"], CLOSED)
+        elif left["grasp"]:
+            l_plan = _Plan(ArmPhase.CLOSE, left["pos"], left["rot"], CLOSED)
+        else:
+            l_plan = self._pick("left", left, socket, r["socket_rot"], towards_x=-1.0)
+        socket_ready = left_holds and not r["socket_on_table"] and socket[2] > 0.08
+
+        # ---- right arm: peg
+        right_holds = right["grasp"] and (abs(right["slide_vel"]) < SLIDE_SETTLED or not r["peg_on_table"])
+        if not right_holds:
+            if right["grasp"]:
+                r_plan = _Plan(ArmPhase.CLOSE, right["pos"], right["rot"], CLOSED)
+            else:
+                r_plan = self._pick("right", right, peg, r["peg_rot"], towards_x=1.0)
+            return {"left": l_plan, "right": r_plan}
+        if not socket_ready:
+            r_plan = self._shift_plan(ArmPhase.CARRY, right, peg, self.PEG_WAIT, self.PICK_ROT["right"], CLOSED)
+            return {"left": l_plan, "right": r_plan}
+        return {"left": l_plan, "right": self._insert(r, right)}
+
+    def _insert(self, r, right) -> _Plan:
+        """Align the held peg with the socket's axis, then push it in along that axis (rigid grasp assumed)."""
+        peg, socket = r["peg_pos"], r["socket_pos"]
+        s_axis = self._axis_towards(r["socket_rot"], peg - socket)  # socket axis, pointing out towards the peg
+        p_axis = self._axis_towards(r["peg_rot"], -s_axis)  # peg axis, pointing into the socket
+        # Rotation taking the peg's axis onto -s_axis (the minimal one), applied about the peg centre.
+        v = np.cross(p_axis, -s_axis)
+        c = float(p_axis @ -s_axis)
+        vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+        align = np.eye(3) + vx + vx @ vx / (1.0 + c) if c > -0.999 else np.eye(3)
+        rel = peg - socket
+        along = float(rel @ s_axis)
+        lateral = float(np.linalg.norm(rel - along * s_axis))
+        misaligned = float(np.linalg.norm(v))
+        in_line = lateral < self.ALIGN_TOL and misaligned < 0.05
+        inside = along < self.STANDOFF - 0.02 and lateral < 0.008  # tip already past the opening region
+        if (in_line and along < self.STANDOFF + 0.02) or inside:
+            goal, phase = socket + self.INSERTED * s_axis, ArmPhase.ENGAGE
+            if along <= self.INSERTED + 0.005:
+                phase = ArmPhase.HOLD
+        else:
+            goal, phase = socket + self.STANDOFF * s_axis, ArmPhase.APPROACH
+            if along < self.STANDOFF - 0.02:
+                # Misaligned and close to the socket: back straight out before correcting sideways.
+                goal = peg + (self.STANDOFF - along) * s_axis
+        tool_goal = goal + align @ (right["pos"] - peg)
+        return _Plan(phase, tool_goal, align @ right["rot"], CLOSED)
+
+
+# ================================================================================================ factory
+_EXPERTS: dict[str, type[Expert]] = {"transfer_cube": TransferCubeExpert, "insertion": InsertionExpert}
+
+
+def make_expert(
+    task: str, *, noise_std: float = 0.0, delay_steps: int = 0, skill: float = 1.0, seed: int | None = None
+) -> Expert:
+    """The closed-loop scripted expert of `task` ('transfer_cube' / 'insertion'); see `Expert` for the options."""
+    get_task(task)  # clear error for unknown names
+    return _EXPERTS[task](noise_std=noise_std, delay_steps=delay_steps, skill=skill, seed=seed)
