@@ -100,6 +100,7 @@ class AlohaEnv(gym.Env):
         out_of_range: 'clip' (default) clips actions to `action_space` (MuJoCo would clamp the controls to the
             same ranges anyway); 'error' raises. NaN/inf actions always raise.
         shadows, reflections, multisampling: render quality; off by default for speed.
+        mesh_cell: render-only mesh simplification cell in metres (0: full meshes); see `RenderSettings`.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
@@ -116,6 +117,7 @@ class AlohaEnv(gym.Env):
         shadows: bool = False,
         reflections: bool = False,
         multisampling: bool = False,
+        mesh_cell: float = RenderSettings.mesh_cell,
     ):
         super().__init__()
         self.task = get_task(task)
@@ -144,7 +146,7 @@ class AlohaEnv(gym.Env):
             self.model,
             self.observation_height,
             self.observation_width,
-            RenderSettings(shadows=shadows, reflections=reflections, multisampling=multisampling),
+            RenderSettings(shadows=shadows, reflections=reflections, multisampling=multisampling, mesh_cell=mesh_cell),
         )
         self._step_count = 0
 

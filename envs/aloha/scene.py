@@ -7,6 +7,7 @@ reflections, multisampling) are changed, and only when a renderer is built: they
 
 from __future__ import annotations
 
+import copy
 import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,18 +45,57 @@ def load_model(task: str) -> mujoco.MjModel:
 
 @dataclass(frozen=True)
 class RenderSettings:
-    """Visual quality of offscreen frames. All off by default: ~7x faster with software rendering (Mesa EGL)."""
+    """Visual quality of offscreen frames, tuned by default for software rendering (Mesa EGL).
+
+    Attributes:
+        shadows, reflections, multisampling: off by default (together ~7x faster per frame).
+        mesh_cell: vertex-clustering cell (m) of the render-only mesh simplification; 0 renders the full meshes.
+            At 3 mm the arms keep ~1/4 of their 60k triangles (software rasterizers pay per triangle) and frames
+            differ from full detail by < 0.5 grey levels on average.
+    """
 
     shadows: bool = False
     reflections: bool = False
     multisampling: bool = False
+    mesh_cell: float = 0.003
+
+    def __post_init__(self):
+        if not self.mesh_cell >= 0:
+            raise ValueError(f"mesh_cell must be >= 0 (metres), got {self.mesh_cell}")
+
+
+def simplify_render_meshes(model: mujoco.MjModel, cell: float) -> mujoco.MjModel:
+    """A copy of `model` whose meshes have fewer faces, for rendering only (dynamics never use it).
+
+    Vertex clustering: vertices in one `cell`-sized grid cube collapse onto the first of them; faces that
+    degenerate are dropped. Faces keep referring to existing vertices, so only the face tables shrink.
+    """
+    model = copy.deepcopy(model)
+    if cell <= 0:
+        return model
+    for i in range(model.nmesh):
+        va, vn = model.mesh_vertadr[i], model.mesh_vertnum[i]
+        fa, fn = model.mesh_faceadr[i], model.mesh_facenum[i]
+        keys = np.floor(model.mesh_vert[va : va + vn] / cell).astype(np.int64)
+        _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        representative = first[inverse.ravel()]
+        faces = representative[model.mesh_face[fa : fa + fn]]
+        keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+        n = int(keep.sum())
+        model.mesh_face[fa : fa + n] = faces[keep]
+        model.mesh_facenormal[fa : fa + n] = model.mesh_facenormal[fa : fa + fn][keep]
+        if model.mesh_facetexcoord.size:
+            model.mesh_facetexcoord[fa : fa + n] = model.mesh_facetexcoord[fa : fa + fn][keep]
+        model.mesh_facenum[i] = n
+    return model
 
 
 class SceneRenderer:
     """Renders named cameras of one model/data pair at one resolution.
 
-    It writes only the model's `vis` fields (never anything the dynamics read). The GL context is created on
-    first use, not at construction, so an env that is never rendered never opens one.
+    Renders from its own copy of the model (simplified meshes, its own visual settings), so the dynamics model
+    is never touched and two renderers never interfere. `data` must belong to a model of the same structure.
+    The GL context is created on first use, so an env that is never rendered never opens one.
     """
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int, settings: RenderSettings = RenderSettings()):
@@ -67,8 +107,8 @@ class SceneRenderer:
         self._renderer: mujoco.Renderer | None = None
 
     def _build(self) -> mujoco.Renderer:
-        # Visual settings are read from the model when the GL context is made; only `vis` fields change here.
-        model = self._model
+        # Visual settings and meshes are read from the model when the GL context is made.
+        model = simplify_render_meshes(self._model, self.settings.mesh_cell)
         model.vis.quality.offsamples = 4 if self.settings.multisampling else 0
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, self.height)
