@@ -13,6 +13,10 @@ import sys
 #: name → (module:function, one-line help). One line here per subcommand.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "rollout": ("lerobot_dagger.rollout:main", "Roll out both scenes for a few steps and save PNG frames"),
+    "info": ("lerobot_dagger.rounds:main", "Per-round table of a DAgger dataset (episodes, frames, labels, interventions, success)"),
+    "viz": ("lerobot_dagger.rerun_view:main", "Show a dataset episode / round in rerun (interventions, gate, overlays)"),
+    "plot": ("lerobot_dagger.plots:main", "Plot metrics.jsonl of one or more runs to a PNG"),
+    "train": ("lerobot_dagger.training:main", "Retrain ACT / diffusion on chosen rounds of a DAgger dataset (LeRobot trainer)"),
 }
 
 

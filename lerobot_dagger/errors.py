@@ -19,3 +19,23 @@ class DatasetMismatchError(DaggerError, ValueError):
 
 class CheckpointNotFoundError(DaggerError, FileNotFoundError):
     """A policy checkpoint path does not exist or holds no pretrained model."""
+
+
+class DatasetNotFoundError(DaggerError, FileNotFoundError):
+    """No LeRobot dataset at the given path / repo id (no `meta/info.json`)."""
+
+
+class EpisodeNotFoundError(DaggerError, IndexError):
+    """An episode index or round is not in a dataset (the message lists the ones that exist)."""
+
+
+class MissingFeaturesError(DaggerError, ValueError):
+    """A dataset lacks the features an operation needs (e.g. a plain LeRobot dataset without DAgger columns)."""
+
+
+class MetricsError(DaggerError, ValueError):
+    """A run's `metrics.jsonl` is missing, empty or has rows without the required fields."""
+
+
+class DatasetNotFoundError(DaggerError, FileNotFoundError):
+    """A dataset root does not exist or holds no finalized LeRobot dataset (meta/info.json, data/*.parquet)."""
