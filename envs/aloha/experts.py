@@ -50,7 +50,7 @@ SLIDE_SETTLED = 0.02
 #: Max tool-point displacement (m) and rotation (rad) commanded per 50 Hz step at skill 1.
 #: sim-facts: limiting targets to ~1.5 cm/step avoided the instabilities of full jumps.
 MAX_STEP_POS = 0.015
-MAX_STEP_ROT = 0.08
+MAX_STEP_ROT = 0.04
 #: Tool within this distance (m) of its grasp point: close the gripper.
 GRASP_TOL = 0.012
 #: Height (m) above the object of the pre-grasp hover pose.
@@ -59,6 +59,11 @@ HOVER = 0.08
 SKILL_JITTER = 0.01
 #: Gripper pitch below horizontal for top grasps (rad), as in ACT's scripted policies.
 PICK_PITCH = np.deg2rad(60.0)
+
+
+def grip_slide(width: float) -> float:
+    """Finger slide (m) when gripping an object `width` m wide (measured: 4 cm cube 0.042, 4.4 cm socket 0.044)."""
+    return 0.021 + 0.53 * width
 
 
 def _rx(a: float) -> np.ndarray:
@@ -283,6 +288,7 @@ class Expert:
         pos, rot = self.ik.tool_pose(self.data, arm)
         slide_idx = ARM_QPOS[arm][-1] + 1
         touches = [self._touching(g, object_geoms) for g in self._finger_geoms[arm]]
+        table = frozenset([self._table_geom])
         return {
             "pos": pos,
             "rot": rot,
@@ -290,6 +296,7 @@ class Expert:
             "slide_vel": float(self.data.qvel[slide_idx]),
             "touch_any": any(touches),
             "grasp": all(touches),
+            "on_table": any(self._touching(g, table) for g in self._finger_geoms[arm]),
         }
 
     def _read(self, state: SimState) -> dict:
@@ -320,16 +327,25 @@ class Expert:
         return action
 
     # -------------------------------------------------------------------------------------- shared pieces
-    def _pick_plan(self, arm: str, tool: dict, grasp_pos: np.ndarray, rot: np.ndarray, hover: float = HOVER) -> _Plan:
+    def _pick_plan(
+        self, arm: str, tool: dict, grasp_pos: np.ndarray, rot: np.ndarray, width: float, hover: float = HOVER
+    ) -> _Plan:
         """Top grasp of a free object at `grasp_pos` with orientation `rot`: reach, descend, close.
 
-        Markov rules: close when the tool is within GRASP_TOL of the grasp point (or both fingers already touch
-        the object); descend when the (open) tool is above the grasp point within 1 cm horizontally; otherwise
+        `width` (m) is the object's width between the fingers: a closing gripper whose slide has gone below
+        the slide of that width (minus a margin) has missed, and opens again.
+        Markov rules: close when the tool is within GRASP_TOL of the grasp point and the fingers are not closed
+        past the object's width (or both fingers already touch the object); descend when the (open) tool is above the grasp point within 1 cm horizontally; otherwise
         reach the hover pose, rising first when low so as not to sweep the object.
         """
         offset = tool["pos"] - grasp_pos
         horizontal = float(np.linalg.norm(offset[:2]))
-        if tool["grasp"] or (np.linalg.norm(offset) < GRASP_TOL and tool["slide"] > SLIDE_OPEN - 0.01):
+        if tool["grasp"]:
+            return _Plan(ArmPhase.CLOSE, grasp_pos, rot, CLOSED)
+        if tool["on_table"]:
+            # Fingers stuck on the table (they cannot close there): lift straight up, open.
+            return _Plan(ArmPhase.REACH, tool["pos"] + np.array([0.0, 0.0, 0.03]), rot, OPEN)
+        if np.linalg.norm(offset) < GRASP_TOL and tool["slide"] > grip_slide(width) - 0.004:
             return _Plan(ArmPhase.CLOSE, grasp_pos, rot, CLOSED)
         hover_pos = grasp_pos + np.array([0.0, 0.0, hover])
         if horizontal < 0.01 and -0.005 < offset[2] < hover + 0.02 and tool["slide"] > SLIDE_OPEN:
@@ -339,6 +355,20 @@ class Expert:
             up = np.array([tool["pos"][0], tool["pos"][1], grasp_pos[2] + hover])
             return _Plan(ArmPhase.REACH, up, rot, OPEN)
         return _Plan(ArmPhase.REACH, hover_pos, rot, OPEN)
+
+    @staticmethod
+    def _holds(tool: dict, obj_pos: np.ndarray, width: float, on_table: bool) -> bool:
+        """Whether an arm holds an object `width` m wide whose centre is at `obj_pos`.
+
+        Both fingers touching it, or the fingers closed to the object's width with the object between them
+        (fingertip grips of the thin peg lose both contacts for a step now and then while the peg stays put;
+        reopening then would drop it); and the grip has settled or already carries the object off the table.
+        """
+        local = tool["rot"].T @ (obj_pos - tool["pos"])  # object centre in the gripper frame, from the tool point
+        between = -0.05 < local[0] < 0.04 and abs(local[1]) < 0.006 and abs(local[2]) < 0.03
+        closed_on_it = abs(tool["slide"] - grip_slide(width)) < 0.004
+        held = tool["grasp"] or (closed_on_it and (tool["touch_any"] or between))
+        return held and (abs(tool["slide_vel"]) < SLIDE_SETTLED or not on_table)
 
     @staticmethod
     def _shift_plan(phase: ArmPhase, tool: dict, obj_pos: np.ndarray, obj_goal: np.ndarray, rot, gripper) -> _Plan:
@@ -391,7 +421,7 @@ class TransferCubeExpert(Expert):
         left_wait = _Plan(ArmPhase.IDLE, self.MEET - np.array([self.STANDOFF, 0, 0]), self.LEFT_ROT, OPEN)
         right_rest = self.MEET + np.array([0.12, 0.0, 0.03])
 
-        if left["grasp"] and abs(left["slide_vel"]) < SLIDE_SETTLED:
+        if self._holds(left, box, 0.04, on_table=True):
             # Handover done on the left side: left keeps the cube at the meeting point, right lets go and leaves.
             l_plan = self._shift_plan(ArmPhase.HOLD, left, box, self.MEET, self.LEFT_ROT, CLOSED)
             if right["touch_any"] and right["slide"] < SLIDE_OPEN:
@@ -400,7 +430,7 @@ class TransferCubeExpert(Expert):
                 r_plan = _Plan(ArmPhase.RETREAT, right_rest, self.PICK_ROT, OPEN)
             return {"left": l_plan, "right": r_plan}
 
-        right_holds = right["grasp"] and (abs(right["slide_vel"]) < SLIDE_SETTLED or not r["box_on_table"])
+        right_holds = self._holds(right, box, 0.04, r["box_on_table"])
         if right_holds:
             if np.linalg.norm(box - self.MEET) > self.MEET_TOL:
                 r_plan = self._shift_plan(ArmPhase.CARRY, right, box, self.MEET, self.PICK_ROT, CLOSED)
@@ -415,7 +445,7 @@ class TransferCubeExpert(Expert):
         yaw = _yaw_about_up(r["box_rot"], np.pi / 2)
         rot = _rz(yaw) @ self.PICK_ROT
         grasp = box + np.array([0.0, 0.0, self.GRASP_DZ])
-        r_plan = self._pick_plan("right", right, grasp, rot)
+        r_plan = self._pick_plan("right", right, grasp, rot, width=0.04)
         if left["touch_any"]:
             # The left arm is in the way of a free cube (e.g. a failed handover): open and back off.
             return {"left": _Plan(ArmPhase.RETREAT, left_wait.pos, self.LEFT_ROT, OPEN), "right": r_plan}
@@ -425,7 +455,7 @@ class TransferCubeExpert(Expert):
         """Left arm takes the cube presented at the meeting point: stand-off, move in along +x, close."""
         offset = left["pos"] - box
         lateral = float(np.linalg.norm(offset[1:]))
-        if left["grasp"] or (np.linalg.norm(offset) < GRASP_TOL and left["slide"] > SLIDE_OPEN - 0.01):
+        if left["grasp"] or (np.linalg.norm(offset) < GRASP_TOL and left["slide"] > grip_slide(0.04) - 0.004):
             return _Plan(ArmPhase.CLOSE, box, self.LEFT_ROT, CLOSED)
         if lateral < 0.01 and -self.STANDOFF - 0.02 < offset[0] < 0.01 and left["slide"] > SLIDE_OPEN:
             return _Plan(ArmPhase.ENGAGE, box, self.LEFT_ROT, OPEN)
@@ -456,7 +486,10 @@ class InsertionExpert(Expert):
     #: Grasp points along each object's axis (m) from its centre, towards the arm holding it, and heights.
     GRASP_ALONG = 0.02
     GRASP_DZ = 0.012
-    PICK_ROT = {arm: NEUTRAL_ROT[arm] @ _ry(PICK_PITCH) for arm in ARMS}
+    MIN_GRASP_Z = 0.026
+    #: Socket from the side at ACT's 60° pitch; the thin, low peg straight from above (at 60° the pitched
+    #: fingertips hit the table before they reach around the 2 cm peg, and the grip slips when lifting).
+    PICK_ROT = {"left": NEUTRAL_ROT["left"] @ _ry(PICK_PITCH), "right": NEUTRAL_ROT["right"] @ _ry(np.pi / 2)}
 
     def __init__(self, **options):
         super().__init__(**options)
@@ -485,20 +518,22 @@ class InsertionExpert(Expert):
         axis = rot[:, 0]
         return axis if axis @ direction >= 0 else -axis
 
-    def _pick(self, arm, tool, obj_pos, obj_rot, towards_x):
+    def _pick(self, arm, tool, obj_pos, obj_rot, towards_x, width):
         axis = self._axis_towards(obj_rot, np.array([towards_x, 0.0, 0.0]))
         # The long axis lies horizontal when the object rests on the table; yaw the gripper to be square to it.
         yaw = _wrap(float(np.arctan2(axis[1], axis[0])) - (0.0 if towards_x > 0 else np.pi), 2 * np.pi)
         rot = _rz(yaw) @ self.PICK_ROT[arm]
-        grasp = obj_pos + self.GRASP_ALONG * axis + np.array([0.0, 0.0, self.GRASP_DZ])
-        return self._pick_plan(arm, tool, grasp, rot)
+        grasp = obj_pos + self.GRASP_ALONG * axis
+        # The pitched fingertips reach ~2 cm below the tool point: keep them off the table for the low peg.
+        grasp[2] = max(grasp[2] + self.GRASP_DZ, self.MIN_GRASP_Z)
+        return self._pick_plan(arm, tool, grasp, rot, width)
 
     def _plan(self, r):
         left, right = r["left"], r["right"]
         peg, socket = r["peg_pos"], r["socket_pos"]
 
         # ---- left arm: socket
-        left_holds = left["grasp"] and (abs(left["slide_vel"]) < SLIDE_SETTLED or not r["socket_on_table"])
+        left_holds = self._holds(left, socket, 0.044, r["socket_on_table"])
         if left_holds:
             near = np.linalg.norm(socket - self.SOCKET_GOAL) < 0.03
             phase = ArmPhase.HOLD if near else ArmPhase.CARRY
@@ -506,16 +541,17 @@ class InsertionExpert(Expert):
         elif left["grasp"]:
             l_plan = _Plan(ArmPhase.CLOSE, left["pos"], left["rot"], CLOSED)
         else:
-            l_plan = self._pick("left", left, socket, r["socket_rot"], towards_x=-1.0)
-        socket_ready = left_holds and not r["socket_on_table"] and socket[2] > 0.08
+            l_plan = self._pick("left", left, socket, r["socket_rot"], towards_x=-1.0, width=0.044)
+        # Present the peg only to a socket held still at its goal (aligning to a moving socket shakes the peg).
+        socket_ready = left_holds and not r["socket_on_table"] and np.linalg.norm(socket - self.SOCKET_GOAL) < 0.03
 
         # ---- right arm: peg
-        right_holds = right["grasp"] and (abs(right["slide_vel"]) < SLIDE_SETTLED or not r["peg_on_table"])
+        right_holds = self._holds(right, peg, 0.02, r["peg_on_table"])
         if not right_holds:
             if right["grasp"]:
                 r_plan = _Plan(ArmPhase.CLOSE, right["pos"], right["rot"], CLOSED)
             else:
-                r_plan = self._pick("right", right, peg, r["peg_rot"], towards_x=1.0)
+                r_plan = self._pick("right", right, peg, r["peg_rot"], towards_x=1.0, width=0.02)
             return {"left": l_plan, "right": r_plan}
         if not socket_ready:
             r_plan = self._shift_plan(ArmPhase.CARRY, right, peg, self.PEG_WAIT, self.PICK_ROT["right"], CLOSED)

@@ -38,8 +38,10 @@ class IKSettings:
     """Weights of the IK problem.
 
     position_cost / orientation_cost: FrameTask costs (per metre / per radian) of both gripper frames.
-    posture_cost: weak PostureTask cost pulling towards the start pose; it resolves the redundancy of wrist
-        roll/forearm roll and keeps the solution away from elbow flips.
+    posture_cost: weak PostureTask cost (per rad) pulling the arm joints towards the start pose.
+    roll_posture_cost: stronger posture cost of the two roll joints (forearm roll, wrist rotate): the pair is
+        nearly redundant for small wrist angles, and with a weak cost the IK drifts into a wound-up solution
+        (forearm roll -π, wrist rotate +π, at its limit) from which it cannot reach yawed targets.
     iterations: QP solves per call; each integrates a full step (dt = 1), two are enough for targets a few
         centimetres away (sim-facts: 0.47 ms per label with two).
     damping: Levenberg-Marquardt damping of the QP (regularizes near singularities).
@@ -48,6 +50,7 @@ class IKSettings:
     position_cost: float = 1.0
     orientation_cost: float = 0.3
     posture_cost: float = 1e-3
+    roll_posture_cost: float = 3e-2
     iterations: int = 2
     damping: float = 1e-4
 
@@ -76,7 +79,12 @@ class BimanualIK:
             )
             for arm in ARMS
         }
-        self.posture_task = mink.PostureTask(model, cost=settings.posture_cost)
+        cost = np.zeros(model.nv)
+        for arm in ARMS:
+            # Arm joints precede the objects' free joints: dof index = qpos index.
+            cost[ARM_QPOS[arm]] = settings.posture_cost
+            cost[ARM_QPOS[arm][[3, 5]]] = settings.roll_posture_cost
+        self.posture_task = mink.PostureTask(model, cost=cost)
         if posture is None:
             from lerobot_dagger.envs.aloha.tasks import START_ARM_POSE
 
