@@ -21,10 +21,6 @@ class CheckpointNotFoundError(DaggerError, FileNotFoundError):
     """A policy checkpoint path does not exist or holds no pretrained model."""
 
 
-class DatasetNotFoundError(DaggerError, FileNotFoundError):
-    """No LeRobot dataset at the given path / repo id (no `meta/info.json`)."""
-
-
 class EpisodeNotFoundError(DaggerError, IndexError):
     """An episode index or round is not in a dataset (the message lists the ones that exist)."""
 

@@ -1,0 +1,154 @@
+"""Run plots from `metrics.jsonl`: label efficiency and expert burden per round, several runs on one figure.
+
+`metrics.jsonl` (written by the DAgger loop) holds one JSON object per round with at least
+`run`, `strategy`, `round`, `success_rate`, `success_ci_low`, `success_ci_high`, `cumulative_expert_labels`,
+`expert_time_steps` and `interventions` (see the loop for the full list). Rates are fractions in [0, 1];
+label / step counts are frames.
+
+The figure (PNG, 3 panels side by side):
+1. success rate with its confidence interval (shaded) vs cumulative expert labels, one line per run/strategy;
+2. expert time (frames the expert was in control) per round;
+3. interventions (expert / human takeovers) per round.
+
+`plot_runs(metrics_paths, out_png)` is the library call (the loop calls it after each round);
+`lerobot-dagger plot RUN_DIR [RUN_DIR ...] [--out plot.png]` reads `RUN_DIR/metrics.jsonl` for each.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from lerobot_dagger.errors import MetricsError
+
+METRICS_FILE = "metrics.jsonl"
+REQUIRED = ("strategy", "round", "success_rate", "cumulative_expert_labels")
+
+
+def read_metrics(path: Path | str) -> list[dict[str, Any]]:
+    """Rows of a `metrics.jsonl` (a file, or a run directory holding one), sorted by round.
+
+    Raises:
+        MetricsError: the file is missing, empty, has a line that is not JSON, or rows without the `REQUIRED`
+            fields (the message names the file, line and missing fields). A MetricsError is a ValueError.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / METRICS_FILE
+    if not path.is_file():
+        raise MetricsError(f"no metrics file at {str(path)!r}")
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise MetricsError(f"{path}:{n}: not JSON ({exc.msg})") from exc
+        missing = [k for k in REQUIRED if k not in row]
+        if missing:
+            raise MetricsError(f"{path}:{n}: row lacks {', '.join(missing)} (has {', '.join(sorted(row))})")
+        rows.append(row)
+    if not rows:
+        raise MetricsError(f"{path} holds no rounds")
+    return sorted(rows, key=lambda r: int(r["round"]))
+
+
+def _series_label(rows: list[dict[str, Any]], path: Path) -> str:
+    run = rows[0].get("run") or (path.parent.name if path.name == METRICS_FILE else path.stem)
+    strategy = rows[0]["strategy"]
+    return f"{run} ({strategy})" if strategy and strategy not in str(run) else str(run)
+
+
+def plot_runs(metrics_paths: Sequence[Path | str], out_png: Path | str, *, title: str | None = None) -> Path:
+    """Plot one or several runs' metrics on one figure and write it as a PNG.
+
+    Args:
+        metrics_paths: `metrics.jsonl` files or run directories holding one. Rows of one file with several
+            strategies are split into one series per strategy.
+        out_png: output path (parent directories are created).
+        title: figure title (default: "DAgger runs").
+
+    Returns:
+        `out_png` as a Path.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")  # headless, no display needed; must precede pyplot import
+    import matplotlib.pyplot as plt
+
+    if not metrics_paths:
+        raise MetricsError("no metrics files given")
+    series: list[tuple[str, list[dict[str, Any]]]] = []
+    for p in metrics_paths:
+        p = Path(p)
+        rows = read_metrics(p)
+        by_strategy: dict[str, list[dict[str, Any]]] = {}
+        for r in rows:
+            by_strategy.setdefault(str(r["strategy"]), []).append(r)
+        for group in by_strategy.values():
+            series.append((_series_label(group, p if p.is_file() else p / METRICS_FILE), group))
+
+    fig, (ax_s, ax_t, ax_i) = plt.subplots(1, 3, figsize=(16, 4.8), constrained_layout=True)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    n = len(series)
+    width = 0.8 / max(n, 1)
+    for k, (label, rows) in enumerate(series):
+        c = colors[k % len(colors)]
+        x = [float(r["cumulative_expert_labels"]) for r in rows]
+        y = [float(r["success_rate"]) for r in rows]
+        lo = [float(r.get("success_ci_low", math.nan)) for r in rows]
+        hi = [float(r.get("success_ci_high", math.nan)) for r in rows]
+        ax_s.plot(x, y, "o-", color=c, label=label)
+        if not all(math.isnan(v) for v in lo + hi):
+            ax_s.fill_between(x, lo, hi, color=c, alpha=0.18, linewidth=0)
+        rounds = [int(r["round"]) for r in rows]
+        offs = [rd + (k - (n - 1) / 2) * width for rd in rounds]
+        ax_t.bar(offs, [float(r.get("expert_time_steps", 0)) for r in rows], width=width, color=c, label=label)
+        ax_i.bar(offs, [float(r.get("interventions", 0)) for r in rows], width=width, color=c, label=label)
+    ax_s.set(xlabel="cumulative expert labels (frames)", ylabel="success rate", ylim=(-0.02, 1.02),
+             title="Success vs expert labels (shaded: CI)")
+    ax_t.set(xlabel="round", ylabel="expert time (frames)", title="Expert time per round")
+    ax_i.set(xlabel="round", ylabel="interventions", title="Interventions per round")
+    for ax in (ax_t, ax_i):
+        ax.xaxis.get_major_locator().set_params(integer=True)
+    for ax in (ax_s, ax_t, ax_i):
+        ax.grid(alpha=0.3)
+    ax_s.legend(fontsize="small", loc="best")
+    fig.suptitle(title or "DAgger runs")
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def main() -> int:
+    """`lerobot-dagger plot RUN_DIR [RUN_DIR ...] [--out plot.png]`."""
+    import argparse
+
+    parser = argparse.ArgumentParser(
+        prog=sys.argv[0],
+        description="Plot success (with CI) vs cumulative expert labels, expert time and interventions per "
+        "round from RUN_DIR/metrics.jsonl; several runs go on one figure.",
+    )
+    parser.add_argument("runs", nargs="+", type=Path, help="run directories (or metrics.jsonl files)")
+    parser.add_argument("--out", type=Path, default=None, help="output PNG (default: RUN_DIR/plot.png for one run, "
+                        "./runs_plot.png for several)")
+    parser.add_argument("--title", default=None)
+    args = parser.parse_args()
+    out = args.out
+    if out is None:
+        first = args.runs[0]
+        out = (first if first.is_dir() else first.parent) / "plot.png" if len(args.runs) == 1 else Path("runs_plot.png")
+    try:
+        plot_runs(args.runs, out, title=args.title)
+    except MetricsError as exc:
+        print(f"lerobot-dagger plot: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}")
+    return 0
