@@ -1,0 +1,277 @@
+"""Roll out episodes: env + learner + expert + strategy → frames for the recorder (and for evaluation).
+
+One step of an episode (see `run_episode`)::
+
+    state  = env.get_state()                         # complete simulator snapshot
+    label  = expert.act(state)                       # what the expert would do here (always, ~1 ms)
+    propose = learner.act(obs)                       # the learner's proposal (skipped for pure demos)
+    d      = strategy.decide(propose, label)         # who acts, is it a label, gate score, segment
+    exec   = label if d.expert_acts else propose
+    frame  = obs + {action: label if d.labeled else exec, provenance...}
+    obs    = env.step(exec)
+
+Action chunking on a handover: whenever control passes between learner and expert (either way) the learner's
+queued chunk is dropped (`policy.reset()`), so after the expert hands back, the learner re-plans from the state
+the expert left it in instead of replaying actions planned before the takeover.
+
+Parallelism: `iter_episodes(spec, seeds, num_envs=N)` runs episodes in N worker processes (each builds its own
+env, expert and learner once); results come back in seed order, and each episode depends only on its seed, so
+the data are identical for any N.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import multiprocessing
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_dagger import schema
+from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, make_strategy
+
+_NAN_ACTION = np.full(schema.ACTION_DIM, np.nan, dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """Which scene and observations (picklable, so worker processes can rebuild the env)."""
+
+    task: str = "transfer_cube"
+    obs_type: str = "state"
+    cameras: tuple[str, ...] = ("top",)
+    observation_height: int = 480
+    observation_width: int = 640
+    episode_length: int = 400
+
+    def make_env(self):
+        from lerobot_dagger.envs import make_env
+
+        options = {}
+        if self.obs_type != "state":
+            options = dict(cameras=self.cameras, observation_height=self.observation_height, observation_width=self.observation_width)
+        return make_env(self.task, obs_type=self.obs_type, max_episode_steps=self.episode_length, **options)
+
+
+@dataclass(frozen=True)
+class ExpertSpec:
+    """Options of the simulated operator (see `lerobot_dagger.envs.aloha.experts.Expert`)."""
+
+    noise_std: float = 0.0
+    delay_steps: int = 0
+    skill: float = 1.0
+
+    def make(self, task: str):
+        from lerobot_dagger.envs.aloha.experts import make_expert
+
+        return make_expert(task, noise_std=self.noise_std, delay_steps=self.delay_steps, skill=self.skill, seed=0)
+
+
+class PolicyRunner:
+    """A LeRobot policy checkpoint with its processors, acting on single env observations.
+
+    Args:
+        checkpoint: a `pretrained_model/` folder written by LeRobot's trainer.
+        device: torch device for inference.
+    """
+
+    def __init__(self, checkpoint: str | Path, device: str = "cpu"):
+        import torch
+        from lerobot.configs.policies import PreTrainedConfig
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        from lerobot_dagger.errors import CheckpointNotFoundError
+
+        path = Path(checkpoint)
+        if not (path / "config.json").is_file() or not (path / "model.safetensors").is_file():
+            raise CheckpointNotFoundError(f"No pretrained policy at {path} (expected config.json and model.safetensors)")
+        self.path = path
+        self._torch = torch
+        config = PreTrainedConfig.from_pretrained(path)
+        config.device = device
+        config.pretrained_path = path
+        self.policy = get_policy_class(config.type).from_pretrained(path, config=config)
+        self.policy.eval()
+        self.preprocessor, self.postprocessor = make_pre_post_processors(
+            config, pretrained_path=path, preprocessor_overrides={"device_processor": {"device": device}}
+        )
+        self.input_keys = tuple(config.input_features)
+        self.device = device
+
+    def reset(self) -> None:
+        """Drop queued actions (new episode or handover)."""
+        self.policy.reset()
+
+    def act(self, obs: dict) -> np.ndarray:
+        """(14,) float32 action for one env observation (gym-aloha keys)."""
+        torch = self._torch
+        batch = {}
+        frame = schema.observation_to_frame(obs, {k: {} for k in self.input_keys})
+        for key, value in frame.items():
+            tensor = torch.from_numpy(value)
+            if value.dtype == np.uint8:  # (H, W, 3) uint8 → (3, H, W) float in [0, 1], as LeRobot's env path
+                tensor = tensor.permute(2, 0, 1).float() / 255.0
+            batch[key] = tensor.unsqueeze(0)
+        with torch.inference_mode():
+            action = self.postprocessor(self.policy.select_action(self.preprocessor(batch)))
+        return action.squeeze(0).cpu().numpy().astype(np.float32)
+
+
+@dataclass
+class EpisodeResult:
+    """One rolled-out episode. `frames` are recorder frames (empty when not recording)."""
+
+    seed: int
+    success: bool
+    length: int
+    frames: list[dict] = field(default_factory=list, repr=False)
+    max_reward_stage: int = 0
+
+
+def _frame(obs: dict, features: dict, decision: Decision, label, executed, proposal) -> dict:
+    frame = schema.observation_to_frame(obs, features)
+    frame[schema.ACTION] = np.asarray(label if decision.labeled else executed, dtype=np.float32)
+    frame[schema.INTERVENTION] = np.array([decision.intervention])
+    frame[schema.CONTROL_SOURCE] = np.array([int(decision.source)], dtype=np.int64)
+    frame[schema.EXPERT_LABELED] = np.array([decision.labeled])
+    frame[schema.POLICY_ACTION] = _NAN_ACTION if proposal is None else np.asarray(proposal, dtype=np.float32)
+    frame[schema.EXPERT_ACTION] = _NAN_ACTION if label is None else np.asarray(label, dtype=np.float32)
+    frame[schema.EXECUTED_ACTION] = np.asarray(executed, dtype=np.float32)
+    frame[schema.GATE_SCORE] = np.array([decision.gate_score], dtype=np.float32)
+    frame[schema.SEGMENT] = np.array([int(decision.segment)], dtype=np.int64)
+    return frame
+
+
+_AUTONOMOUS = Decision(source=schema.ControlSource.POLICY, labeled=False)
+
+
+def run_episode(
+    env,
+    seed: int,
+    *,
+    strategy: Strategy | None,
+    expert=None,
+    policy: PolicyRunner | None = None,
+    features: dict[str, dict] | None = None,
+    on_frame=None,
+) -> EpisodeResult:
+    """Roll out one episode from `env.reset(seed=seed)`.
+
+    Args:
+        strategy: decides each step; None runs the learner alone (evaluation: no expert queries).
+        expert: the expert (needed unless `strategy` is None).
+        policy: the learner (needed unless the strategy is pure demonstration).
+        features: recorder features; when given, each step's frame is kept in `EpisodeResult.frames`.
+        on_frame: optional callback `(frame, step)` (live view), called with each recorded frame.
+    """
+    rng = np.random.default_rng(seed)
+    obs, info = env.reset(seed=seed)
+    if strategy is not None:
+        strategy.reset(rng)
+        expert.rng = np.random.default_rng(rng.integers(2**63))  # the operator's noise: from this episode's seed
+        expert.reset()
+    if policy is not None:
+        policy.reset()
+    uses_policy = policy is not None and (strategy is None or strategy.config.needs_policy)
+    frames, success, stage, t = [], False, 0, 0
+    expert_in_control = None
+    sim = env.unwrapped
+    while True:
+        proposal = policy.act(obs) if uses_policy else None
+        if strategy is None:
+            label, decision = None, _AUTONOMOUS
+        else:
+            label = expert.act(sim.get_state())
+            decision = strategy.decide(proposal, label)
+        executed = label if decision.expert_acts else proposal
+        if uses_policy and expert_in_control is not None and decision.expert_acts != expert_in_control:
+            policy.reset()  # handover: the queued chunk was planned for a different situation
+        expert_in_control = decision.expert_acts
+        if features is not None:
+            frame = _frame(obs, features, decision, label, executed, proposal)
+            frames.append(frame)
+            if on_frame is not None:
+                on_frame(frame, t)
+        obs, _, terminated, truncated, info = env.step(executed)
+        t += 1
+        stage = max(stage, int(info["reward_stage"]))
+        success = success or bool(info["is_success"])
+        if terminated or truncated:
+            break
+    return EpisodeResult(seed=seed, success=success, length=t, frames=frames, max_reward_stage=stage)
+
+
+@dataclass(frozen=True)
+class RolloutSpec:
+    """Everything a (worker) process needs to roll out episodes of one round."""
+
+    scene: SceneSpec
+    strategy: StrategyConfig | None
+    round_index: int = 0
+    expert: ExpertSpec = ExpertSpec()
+    checkpoint: str | None = None
+    features: dict | None = None
+    device: str = "cpu"
+
+
+class _Worker:
+    """Env, expert, learner and strategy of one process, built once and reused for its episodes."""
+
+    def __init__(self, spec: RolloutSpec):
+        self.spec = spec
+        self.env = spec.scene.make_env()
+        self.strategy = make_strategy(spec.strategy, spec.round_index) if spec.strategy is not None else None
+        self.expert = spec.expert.make(spec.scene.task) if spec.strategy is not None else None
+        needs_policy = spec.strategy is None or spec.strategy.needs_policy
+        if needs_policy and spec.checkpoint is None:
+            from lerobot_dagger.errors import ConfigError
+
+            raise ConfigError(f"strategy {getattr(spec.strategy, 'type', 'eval')!r} needs a policy checkpoint, got None")
+        self.policy = PolicyRunner(spec.checkpoint, spec.device) if needs_policy else None
+
+    def run(self, seed: int) -> EpisodeResult:
+        return run_episode(
+            self.env, seed, strategy=self.strategy, expert=self.expert, policy=self.policy, features=self.spec.features
+        )
+
+
+_PROCESS_WORKER: _Worker | None = None
+
+
+def _init_process(spec: RolloutSpec) -> None:
+    global _PROCESS_WORKER  # one worker per process; the pool's initializer is the only writer
+    import torch
+
+    torch.set_num_threads(1)  # N processes on N cores: no oversubscription
+    _PROCESS_WORKER = _Worker(spec)
+
+
+def _run_in_process(seed: int) -> EpisodeResult:
+    return _PROCESS_WORKER.run(seed)
+
+
+def iter_episodes(spec: RolloutSpec, seeds: Sequence[int], num_envs: int = 1, on_frame=None) -> Iterator[EpisodeResult]:
+    """Yield the episodes of `seeds` in order, rolled out in `num_envs` processes (1: in this process).
+
+    `on_frame` (live view) is only supported in-process (num_envs=1).
+    """
+    seeds = [int(s) for s in seeds]
+    if num_envs < 1:
+        from lerobot_dagger.errors import ConfigError
+
+        raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
+    if num_envs == 1 or len(seeds) <= 1:
+        worker = _Worker(spec)
+        for seed in seeds:
+            yield run_episode(
+                worker.env, seed, strategy=worker.strategy, expert=worker.expert, policy=worker.policy,
+                features=spec.features, on_frame=on_frame,
+            )
+        return
+    context = multiprocessing.get_context("spawn")  # torch and MuJoCo GL contexts do not survive fork
+    with concurrent.futures.ProcessPoolExecutor(
+        max_workers=min(num_envs, len(seeds)), mp_context=context, initializer=_init_process, initargs=(spec,)
+    ) as pool:
+        yield from pool.map(_run_in_process, seeds)

@@ -1,0 +1,122 @@
+"""What a DAgger-family strategy is: per step, decide who acts, what is a label, and the gate signal.
+
+A strategy sees, at every control step of a rollout, the learner's proposal and the expert's label for the
+current state (in simulation the expert labels any state for ~1 ms), plus its own gate state. It returns a
+`Decision`; the collection loop executes it and the recorder stores it with the frame. Strategies never touch
+the env, the policy or the dataset, so each is a small, testable state machine.
+
+One registry: every strategy is a `StrategyConfig` subclass registered by name with
+`@StrategyConfig.register_subclass("name")` and bound to its implementation with `@register_strategy(Config)`.
+Adding a strategy is one file plus those two decorators.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+from dataclasses import dataclass
+
+import draccus
+import numpy as np
+
+from lerobot_dagger.errors import ConfigError
+from lerobot_dagger.schema import ControlSource, Segment
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The outcome of one step.
+
+    Attributes:
+        source: who produces the executed action.
+        labeled: the frame's training label (`action`) is the expert's action (else the executed action).
+        intervention: the expert/human is in control because it intervened (LeRobot's `intervention` flag).
+        gate_score: the strategy's gate signal for this step (NaN if it has none).
+        segment: where the frame lies relative to an intervention.
+    """
+
+    source: ControlSource
+    labeled: bool
+    intervention: bool = False
+    gate_score: float = float("nan")
+    segment: Segment = Segment.NONE
+
+    @property
+    def expert_acts(self) -> bool:
+        return self.source in (ControlSource.EXPERT, ControlSource.HUMAN, ControlSource.BETA_EXPERT)
+
+
+@dataclass
+class StrategyConfig(draccus.ChoiceRegistry, abc.ABC):
+    """Base of strategy configs (`--strategy.type=<name>`)."""
+
+    @property
+    def type(self) -> str:
+        return self.get_choice_name(self.__class__)
+
+    @property
+    def needs_policy(self) -> bool:
+        """Whether rollouts need a learner (False only for pure expert demonstrations)."""
+        return True
+
+    def params(self) -> dict:
+        """The strategy's parameters as plain values, stored with every episode."""
+        return {"type": self.type, **dataclasses.asdict(self)}
+
+    def validate(self) -> None:
+        """Raise `ConfigError` naming any invalid field."""
+
+
+class Strategy(abc.ABC):
+    """A strategy instance for one round. `reset` starts an episode; `decide` is called once per step."""
+
+    def __init__(self, config: StrategyConfig, round_index: int):
+        config.validate()
+        self.config = config
+        self.round_index = round_index
+
+    @abc.abstractmethod
+    def reset(self, rng: np.random.Generator) -> None:
+        """Start an episode; all randomness of the episode comes from `rng`."""
+
+    @abc.abstractmethod
+    def decide(self, policy_action: np.ndarray | None, expert_action: np.ndarray) -> Decision:
+        """Decide the current step from the learner's proposal (None without a learner) and the expert label."""
+
+    def episode_params(self) -> dict:
+        """Parameters in force for this round (e.g. the scheduled β), stored with each episode."""
+        return self.config.params()
+
+
+_IMPLEMENTATIONS: dict[type[StrategyConfig], type[Strategy]] = {}
+
+
+def register_strategy(config_cls: type[StrategyConfig]):
+    """Class decorator binding a `Strategy` implementation to its config class (duplicates are refused)."""
+
+    def wrap(cls: type[Strategy]) -> type[Strategy]:
+        if config_cls in _IMPLEMENTATIONS:
+            raise ValueError(f"{config_cls.__name__} already has a strategy: {_IMPLEMENTATIONS[config_cls].__name__}")
+        _IMPLEMENTATIONS[config_cls] = cls
+        return cls
+
+    return wrap
+
+
+def make_strategy(config: StrategyConfig, round_index: int) -> Strategy:
+    """The strategy of `config` for round `round_index` (1-based for corrective rounds, 0 for demos)."""
+    if type(config) not in _IMPLEMENTATIONS:
+        raise ConfigError(
+            f"No strategy implementation for {type(config).__name__}; known: {sorted(StrategyConfig.get_known_choices())}"
+        )
+    return _IMPLEMENTATIONS[type(config)](config, round_index)
+
+
+def action_discrepancy(policy_action: np.ndarray, expert_action: np.ndarray) -> float:
+    """L2 distance between two (14,) actions (rad for joints, normalized opening for grippers)."""
+    return float(np.linalg.norm(np.asarray(policy_action, np.float64) - np.asarray(expert_action, np.float64)))
+
+
+def require(condition: bool, message: str) -> None:
+    if not condition:
+        raise ConfigError(message)

@@ -1,0 +1,73 @@
+"""`dagger`: DAgger with β-mixing (Ross, Gordon & Bagnell 2011).
+
+At every step the expert acts with probability β_r, else the learner; every visited state is labelled by the
+expert. β_r follows a schedule over corrective rounds r = 1, 2, ...:
+
+- constant:    β_r = beta
+- linear:      β_r = max(beta_min, beta - slope · (r - 1))
+- exponential: β_r = max(beta_min, beta · decay^(r - 1))
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from lerobot_dagger.schema import ControlSource
+from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, register_strategy, require
+
+SCHEDULES = ("constant", "linear", "exponential")
+
+
+@StrategyConfig.register_subclass("dagger")
+@dataclass
+class DAggerConfig(StrategyConfig):
+    # Probability that the expert acts at a step in round 1 (0 = pure learner rollouts, 1 = demonstrations).
+    beta: float = 0.5
+    schedule: str = "constant"
+    # linear: β decrease per round
+    slope: float = 0.1
+    # exponential: β multiplier per round
+    decay: float = 0.5
+    # floor of the decaying schedules
+    beta_min: float = 0.0
+
+    def validate(self) -> None:
+        require(0.0 <= self.beta <= 1.0, f"strategy.beta must be in [0, 1], got {self.beta}")
+        require(self.schedule in SCHEDULES, f"strategy.schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        require(self.slope >= 0.0, f"strategy.slope must be >= 0, got {self.slope}")
+        require(0.0 < self.decay <= 1.0, f"strategy.decay must be in (0, 1], got {self.decay}")
+        require(0.0 <= self.beta_min <= self.beta, f"strategy.beta_min must be in [0, beta={self.beta}], got {self.beta_min}")
+
+    def beta_at(self, round_index: int) -> float:
+        """β of corrective round `round_index` (≥ 1)."""
+        self.validate()
+        if round_index < 1:
+            raise ValueError(f"β is defined for corrective rounds >= 1, got round {round_index}")
+        k = round_index - 1
+        if self.schedule == "constant":
+            return self.beta
+        if self.schedule == "linear":
+            return max(self.beta_min, self.beta - self.slope * k)
+        return max(self.beta_min, self.beta * self.decay**k)
+
+
+_EXPERT = Decision(source=ControlSource.BETA_EXPERT, labeled=True)
+_POLICY = Decision(source=ControlSource.POLICY, labeled=True)
+
+
+@register_strategy(DAggerConfig)
+class DAggerStrategy(Strategy):
+    def __init__(self, config: DAggerConfig, round_index: int):
+        super().__init__(config, round_index)
+        self.beta = config.beta_at(max(round_index, 1))
+        self._rng = None
+
+    def reset(self, rng):
+        self._rng = rng
+
+    def decide(self, policy_action, expert_action):
+        # One draw per step, always, so the random stream does not depend on the outcome of earlier draws.
+        return _EXPERT if self._rng.random() < self.beta else _POLICY
+
+    def episode_params(self) -> dict:
+        return {**self.config.params(), "beta_round": self.beta}

@@ -1,0 +1,72 @@
+"""`hg_dagger`: Human-Gated DAgger (Kelly et al. 2019) with a simulated operator.
+
+The operator watches the learner and takes over when its proposal diverges from what the expert would do: the
+gate signal is the L2 distance between the learner's and the expert's (14,) actions. It takes over after the
+distance exceeded `threshold` for `window` consecutive steps, corrects for at least `min_takeover_steps`, and
+hands back once the distance stayed below `release_threshold` for `release_window` steps. Only frames under
+expert control are labels (`intervention=True`, `segment=RECOVERY`); the learner's frames keep its own actions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from lerobot_dagger.schema import ControlSource, Segment
+from lerobot_dagger.strategies.base import (
+    Decision,
+    Strategy,
+    StrategyConfig,
+    action_discrepancy,
+    register_strategy,
+    require,
+)
+
+
+@StrategyConfig.register_subclass("hg_dagger")
+@dataclass
+class HGDAggerConfig(StrategyConfig):
+    # Take over when ||policy - expert|| (rad / normalized gripper) exceeds this for `window` steps.
+    threshold: float = 0.3
+    window: int = 3
+    # Hand back when the distance stays below this for `release_window` steps (hysteresis: <= threshold).
+    release_threshold: float = 0.1
+    release_window: int = 5
+    min_takeover_steps: int = 10
+
+    def validate(self) -> None:
+        require(math.isfinite(self.threshold) and self.threshold > 0, f"strategy.threshold must be > 0, got {self.threshold}")
+        require(
+            0 < self.release_threshold <= self.threshold,
+            f"strategy.release_threshold must be in (0, threshold={self.threshold}], got {self.release_threshold}",
+        )
+        for name in ("window", "release_window"):
+            require(getattr(self, name) >= 1, f"strategy.{name} must be >= 1, got {getattr(self, name)}")
+        require(self.min_takeover_steps >= 0, f"strategy.min_takeover_steps must be >= 0, got {self.min_takeover_steps}")
+
+
+@register_strategy(HGDAggerConfig)
+class HGDAggerStrategy(Strategy):
+    config: HGDAggerConfig
+
+    def reset(self, rng):
+        self.expert_in_control = False
+        self._above = 0
+        self._below = 0
+        self._takeover_steps = 0
+
+    def decide(self, policy_action, expert_action):
+        cfg = self.config
+        score = action_discrepancy(policy_action, expert_action)
+        if not self.expert_in_control:
+            self._above = self._above + 1 if score > cfg.threshold else 0
+            if self._above >= cfg.window:
+                self.expert_in_control, self._takeover_steps, self._below = True, 0, 0
+        else:
+            self._takeover_steps += 1
+            self._below = self._below + 1 if score < cfg.release_threshold else 0
+            if self._takeover_steps >= cfg.min_takeover_steps and self._below >= cfg.release_window:
+                self.expert_in_control, self._above = False, 0
+        if self.expert_in_control:
+            return Decision(ControlSource.EXPERT, labeled=True, intervention=True, gate_score=score, segment=Segment.RECOVERY)
+        return Decision(ControlSource.POLICY, labeled=False, gate_score=score)
