@@ -34,7 +34,7 @@ import mujoco
 import numpy as np
 
 from lerobot_dagger.envs.aloha.env import ACTION_DIM, GRIPPER_INDICES, SimState, _STATE_SPEC
-from lerobot_dagger.envs.aloha.ik import ARM_QPOS, ARMS, BimanualIK
+from lerobot_dagger.envs.aloha.ik import ARM_QPOS, ARMS, BimanualIK, IKSettings
 from lerobot_dagger.envs.aloha.scene import load_model
 from lerobot_dagger.envs.aloha.tasks import get_task, normalize_gripper_position
 
@@ -175,6 +175,7 @@ class Expert:
     """
 
     task_name: str = ""
+    IK_SETTINGS = IKSettings()
 
     def __init__(self, *, noise_std: float = 0.0, delay_steps: int = 0, skill: float = 1.0, seed: int | None = None):
         if not (np.isfinite(noise_std) and noise_std >= 0):
@@ -191,7 +192,7 @@ class Expert:
         self.task = get_task(self.task_name)
         self.model = load_model(self.task_name)
         self.data = mujoco.MjData(self.model)
-        self.ik = BimanualIK(self.model)
+        self.ik = BimanualIK(self.model, self.IK_SETTINGS)
         self._state_size = mujoco.mj_stateSize(self.model, _STATE_SPEC)
         # The arm joints precede the objects' free joints, so their dof indices equal their qpos indices.
         self._arm_dof = {arm: np.array([self.model.jnt_dofadr[j] for j in ARM_QPOS[arm]]) for arm in ARMS}
@@ -388,6 +389,8 @@ class TransferCubeExpert(Expert):
     """
 
     task_name = "transfer_cube"
+    #: The left arm's 90° roll needs the roll joints: only the weak common posture cost on them here.
+    IK_SETTINGS = IKSettings(roll_posture_cost=1e-3)
     #: Where the cube is handed over (world, m), as ACT's scripted policy.
     MEET = np.array([0.0, 0.5, 0.25])
     #: Cube within this distance (m) of MEET counts as presented to the left arm.
