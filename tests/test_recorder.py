@@ -1,0 +1,227 @@
+"""DaggerRecorder on real LeRobotDataset v3 files: round trip, append, validation, crash safety, LeRobot's edit tools."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lerobot_dagger import schema
+from lerobot_dagger.errors import DatasetMismatchError, FrameValidationError
+from lerobot_dagger.recorder import DaggerRecorder, EpisodeMeta, episode_counts, recover
+from lerobot_dagger.rounds import read_episode_table
+
+HERE = Path(__file__).parent
+sys.path.insert(0, str(HERE))
+import _recorder_kill_helper as helper  # noqa: E402
+
+FEATS = helper.features()
+
+
+@pytest.fixture(scope="module")
+def env_frames():
+    """Two short episodes of real env frames (30 steps each, expert in control for steps 10..19)."""
+    from lerobot_dagger.envs import make_env
+
+    env = make_env("transfer_cube", obs_type="state")
+    eps = [list(helper.frames(env, s)) for s in range(2)]
+    env.close()
+    return eps
+
+
+def record(rec, frames, **meta):
+    for f in frames:
+        rec.add_frame(f)
+    return rec.save_episode(EpisodeMeta(**meta))
+
+
+def load(root):
+    from lerobot.datasets import LeRobotDataset
+
+    return LeRobotDataset("local/t", root=root, video_backend="pyav")
+
+
+def test_create_append_roundtrip(tmp_path, env_frames):
+    root = tmp_path / "ds"
+    with DaggerRecorder.create(root, repo_id="local/t", fps=50, features=FEATS, task="cube") as rec:
+        assert record(rec, env_frames[0], round=0, strategy="demo", seed=0, success=True) == 0
+        record(rec, env_frames[1], round=0, strategy="demo", seed=1, success=False)
+    with DaggerRecorder.open(root, features=FEATS, fps=50, robot_type="aloha") as rec:
+        assert record(rec, env_frames[0], round=1, strategy="hg_dagger", strategy_params={"thr": 0.3}, seed=7) == 2
+
+    ds = load(root)
+    assert ds.num_episodes == 3 and len(ds) == 90
+    item = ds[60 + 12]  # episode 2, frame 12: expert in control
+    assert bool(item["intervention"]) and int(item["control_source"]) == 1 and int(item["dagger_round"]) == 1
+    assert ds.meta.tasks.index.tolist() == ["cube"]
+    item = ds[60 + 2]
+    assert not bool(item["intervention"]) and bool(np.isnan(item["expert_action"].numpy()).all())
+    np.testing.assert_allclose(ds[5]["observation.state"].numpy(), env_frames[0][5]["observation.state"], rtol=1e-6)
+
+    t = read_episode_table(root)
+    assert t["episode_index"].tolist() == [0, 1, 2]
+    assert t["dagger_round"].tolist() == [0, 0, 1]
+    assert t["strategy"].tolist() == ["demo", "demo", "hg_dagger"]
+    assert json.loads(t["strategy_params"][2]) == {"thr": 0.3}
+    assert t["success"].tolist()[:2] == [True, False] and t["success"].isna()[2]
+    assert t["n_expert_labels"].tolist() == [10, 10, 10] and t["n_interventions"].tolist() == [1, 1, 1]
+    assert t["n_context_switches"].tolist() == [2, 2, 2] and t["expert_steps"].tolist() == [10, 10, 10]
+
+
+def test_append_mismatch_is_refused_before_writing(tmp_path, env_frames):
+    root = tmp_path / "ds"
+    with DaggerRecorder.create(root, repo_id="local/t", fps=50, features=FEATS, task="cube") as rec:
+        record(rec, env_frames[0])
+    before = {p: p.stat().st_mtime_ns for p in root.rglob("*")}
+    other = {**FEATS, "observation.environment_state": {"dtype": "float32", "shape": (14,), "names": None}}
+    with pytest.raises(DatasetMismatchError, match="observation.environment_state"):
+        DaggerRecorder.open(root, features=other)
+    with pytest.raises(DatasetMismatchError, match="fps 50 in the dataset, 30 requested"):
+        DaggerRecorder.open(root, fps=30)
+    with pytest.raises(DatasetMismatchError, match="robot_type"):
+        DaggerRecorder.open(root, robot_type="koch")
+    assert {p: p.stat().st_mtime_ns for p in root.rglob("*")} == before
+
+
+@pytest.mark.parametrize(
+    "key, value, match",
+    [
+        ("action", np.zeros(13, np.float32), "'action': shape"),
+        ("action", np.full(14, np.nan, np.float32), "'action': 14 NaN/inf"),
+        ("observation.state", np.full(14, np.inf, np.float32), "'observation.state'.*NaN/inf"),
+        ("executed_action", np.full(14, np.nan, np.float32), "'executed_action'"),
+        ("gate_score", np.array([np.inf], np.float32), "'gate_score': 1 inf"),
+        ("intervention", np.array([1]), "'intervention': dtype int64, expected bool"),
+        ("control_source", np.array([0.5]), "'control_source': dtype float64"),
+        ("control_source", np.array([7]), "'control_source': value 7 is not a ControlSource"),
+        ("observation.state", "oops", "'observation.state'"),
+    ],
+)
+def test_bad_frames_are_rejected_naming_the_key(tmp_path, env_frames, key, value, match):
+    with DaggerRecorder.create(tmp_path / "ds", repo_id="local/t", fps=50, features=FEATS, background=False) as rec:
+        rec.add_frame(env_frames[0][0])
+        with pytest.raises(FrameValidationError, match=match):
+            rec.add_frame({**env_frames[0][1], key: value})
+        assert rec.num_buffered_frames == 1  # the bad frame was not buffered
+        rec.discard_episode()
+    assert load(tmp_path / "ds").num_episodes == 0 if (tmp_path / "ds/meta/episodes").exists() else True
+
+
+def test_nan_allowed_where_the_schema_says_and_missing_keys(tmp_path, env_frames):
+    with DaggerRecorder.create(tmp_path / "ds", repo_id="local/t", fps=50, features=FEATS, background=False) as rec:
+        f = {**env_frames[0][0], "gate_score": np.array([np.nan], np.float32), "policy_action": np.full(14, np.nan)}
+        rec.add_frame(f)  # NaN gate score / policy action are "absent", float64 is cast
+        bad = dict(f)
+        del bad["segment"]
+        with pytest.raises(FrameValidationError, match=r"missing \['segment'\]"):
+            rec.add_frame(bad)
+        with pytest.raises(FrameValidationError, match=r"unexpected \['foo'\]"):
+            rec.add_frame({**f, "foo": 1})
+
+
+def test_episode_counts_are_derived_and_checked(tmp_path, env_frames):
+    iv = np.array([0, 1, 1, 0, 1, 0], bool)
+    cs = np.array([0, 2, 2, 0, 3, 0])
+    el = np.array([0, 1, 1, 1, 1, 0], bool)
+    assert episode_counts(iv, cs, el) == {"n_expert_labels": 4, "n_interventions": 2, "n_intervention_steps": 3,
+                                          "n_context_switches": 4, "expert_steps": 3}
+    with DaggerRecorder.create(tmp_path / "ds", repo_id="local/t", fps=50, features=FEATS, background=False) as rec:
+        for f in env_frames[0]:
+            rec.add_frame(f)
+        with pytest.raises(ValueError, match="n_interventions=3 but the frames give 1"):
+            rec.save_episode(EpisodeMeta(n_interventions=3))
+        assert rec.num_buffered_frames == 30  # kept: fix the meta and retry
+        rec.save_episode(EpisodeMeta(n_interventions=1))
+    assert read_episode_table(tmp_path / "ds")["n_interventions"].tolist() == [1]
+
+
+def test_lerobot_edit_tools_work_on_recorded_and_resumed_dataset(tmp_path, env_frames):
+    from lerobot.datasets.dataset_tools import delete_episodes, split_dataset
+
+    root = tmp_path / "ds"
+    with DaggerRecorder.create(root, repo_id="local/t", fps=50, features=FEATS, task="cube") as rec:
+        record(rec, env_frames[0])
+        record(rec, env_frames[1])
+    with DaggerRecorder.open(root) as rec:
+        record(rec, env_frames[0], round=1)
+    ds = load(root)
+    d = delete_episodes(ds, [1], output_dir=tmp_path / "del", repo_id="local/del")
+    assert d.num_episodes == 2 and len(d) == 60 and int(d[45]["dagger_round"]) == 1
+    s = split_dataset(ds, {"a": [0], "b": [1, 2]}, output_dir=tmp_path / "split")
+    assert s["b"].num_episodes == 2 and bool(np.isnan(s["b"][0]["gate_score"]))
+
+
+def test_video_cameras_roundtrip(tmp_path):
+    feats = {**schema.observation_features(7, {"top": (48, 64)}), **schema.dagger_features()}
+    rng = np.random.default_rng(0)
+    root = tmp_path / "vid"
+    with DaggerRecorder.create(root, repo_id="local/t", fps=50, features=feats, task="cube") as rec:
+        for _ in range(2):
+            for _t in range(6):
+                rec.add_frame({
+                    "observation.state": rng.standard_normal(14), "observation.environment_state": rng.standard_normal(7),
+                    "observation.images.top": rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
+                    "action": rng.standard_normal(14), "intervention": False, "control_source": 0,
+                    "expert_labeled": False, "policy_action": rng.standard_normal(14),
+                    "expert_action": np.full(14, np.nan), "executed_action": rng.standard_normal(14),
+                    "gate_score": 0.1, "segment": 0})
+            rec.save_episode()
+    ds = load(root)
+    assert ds.num_episodes == 2 and ds[8]["observation.images.top"].shape == (3, 48, 64)
+
+
+def test_recover_rolls_back_an_uncommitted_episode(tmp_path, env_frames):
+    """A save that died between LeRobot's writes and the sidecar commit (the sidecar lists fewer episodes)."""
+    import shutil
+
+    root = tmp_path / "ds"
+    with DaggerRecorder.create(root, repo_id="local/t", fps=50, features=FEATS, task="cube") as rec:
+        record(rec, env_frames[0])
+        rec.flush()
+        shutil.copy(root / "meta/dagger_episodes.parquet", tmp_path / "sidecar_1")
+        record(rec, env_frames[1])
+    shutil.copy(tmp_path / "sidecar_1", root / "meta/dagger_episodes.parquet")  # episode 1 "not committed"
+    (root / "meta/info.json").write_text("{ torn")  # and info.json torn mid-write
+    report = recover(root)
+    assert report["rolled_back_episodes"] == [1]
+    ds = load(root)
+    assert ds.num_episodes == 1 and len(ds) == 30
+    with DaggerRecorder.open(root) as rec:
+        record(rec, env_frames[1], round=2)
+    assert read_episode_table(root)["dagger_round"].tolist() == [0, 2] and load(root).num_episodes == 2
+
+
+@pytest.mark.parametrize("mode", ["mid_episode", "mid_save"])
+def test_sigkill_keeps_saved_episodes(tmp_path, mode):
+    from lerobot.datasets import LeRobotDataset
+
+    root = tmp_path / "kill"
+    proc = subprocess.Popen([sys.executable, str(HERE / "_recorder_kill_helper.py"), str(root), "2", mode],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            env={**os.environ, "PYTHONPATH": str(HERE)})
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("READY 2"), line
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    with DaggerRecorder.open(root, features=FEATS, fps=50) as rec:  # recovers, then appends
+        n = rec._next_episode
+        assert n in ((2, 3) if mode == "mid_save" else (2,))
+        for f in helper.frames(__import__("lerobot_dagger.envs", fromlist=["make_env"]).make_env("transfer_cube"), 5):
+            rec.add_frame(f)
+        rec.save_episode(EpisodeMeta(round=2))
+    ds = LeRobotDataset("local/kill", root=root, video_backend="pyav")
+    assert ds.num_episodes == n + 1 and len(ds) == 30 * (n + 1)
+    t = read_episode_table(root)
+    assert t["dagger_round"].tolist() == [1] * n + [2] and t["seed"].tolist()[:2] == [0, 1]
+    assert not (root / "images").exists()
