@@ -351,11 +351,9 @@ class EpisodeLogger:
         self._thresholds = threshold_params(self._meta.get("params"))
         self._set_time(0, self.index)
         self._log_text()
-        self._event(
-            f"episode {self._meta.get('episode_index', '?')} started"
-            + (f" (round {self._meta['round']}" if self._meta.get("round") is not None else " (")
-            + (f", {self._meta['strategy']})" if self._meta.get("strategy") else ")")
-        )
+        info = [f"round {self._meta['round']}"] if self._meta.get("round") is not None else []
+        info += [str(self._meta["strategy"])] if self._meta.get("strategy") else []
+        self._event(f"episode {self._meta.get('episode_index', '?')} started" + (f" ({', '.join(info)})" if info else ""))
 
     def log_frame(self, frame: Mapping[str, Any], frame_index: int | None = None, index: int | None = None) -> None:
         """Log one frame (the dict the recorder gets) at `frame_index` within the episode / `index` overall.
@@ -739,7 +737,8 @@ def visualize(
     log = EpisodeLogger(rec, motor_names, fps=meta.fps)
     has_success_col = "next.success" in meta.features
 
-    ds = LeRobotDataset(repo_id, root=root, episodes=episodes)
+    # pyav: torchcodec needs FFmpeg libraries that are often missing (it then falls back noisily anyway).
+    ds = LeRobotDataset(repo_id, root=root, episodes=episodes, video_backend="pyav")
     keys = [k for k in ds.features if k.startswith(OBS_IMAGES_PREFIX) or k in (OBS_STATE, OBS_ENV_STATE, "action", *DAGGER_KEYS)]
     current, success = None, None
     for i in range(len(ds)):
