@@ -389,8 +389,6 @@ class TransferCubeExpert(Expert):
     """
 
     task_name = "transfer_cube"
-    #: The left arm's 90° roll needs the roll joints: only the weak common posture cost on them here.
-    IK_SETTINGS = IKSettings(roll_posture_cost=1e-3)
     #: Where the cube is handed over (world, m), as ACT's scripted policy.
     MEET = np.array([0.0, 0.5, 0.25])
     #: Cube within this distance (m) of MEET counts as presented to the left arm.
@@ -476,6 +474,7 @@ class InsertionExpert(Expert):
     """
 
     task_name = "insertion"
+    IK_SETTINGS = IKSettings(wrist_rotate_posture_cost=3e-2)
     #: Socket centre held by the left arm (world, m).
     SOCKET_GOAL = np.array([-0.05, 0.5, 0.2])
     #: Peg centre while waiting for the socket (world, m).

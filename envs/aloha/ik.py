@@ -39,9 +39,13 @@ class IKSettings:
 
     position_cost / orientation_cost: FrameTask costs (per metre / per radian) of both gripper frames.
     posture_cost: weak PostureTask cost (per rad) pulling the arm joints towards the start pose.
-    roll_posture_cost: stronger posture cost of the two roll joints (forearm roll, wrist rotate): the pair is
-        nearly redundant for small wrist angles, and with a weak cost the IK drifts into a wound-up solution
-        (forearm roll -π, wrist rotate +π, at its limit) from which it cannot reach yawed targets.
+    roll_posture_cost: stronger posture cost of the forearm roll joint: forearm roll and wrist rotate are nearly
+        redundant for small wrist angles, and with a weak cost the IK drifts into a flipped solution (forearm
+        roll -π, wrist rotate +π at its limit) from which it cannot reach yawed targets. Rolls of the gripper
+        about its pointing axis go to wrist rotate.
+    wrist_rotate_posture_cost: posture cost of wrist rotate (default: the weak `posture_cost`, so that rolls
+        such as the transfer-cube left arm's 90° are free; the insertion expert raises it, which measurably
+        helps its peg alignment: 35/40 vs 21/30 successes).
     iterations: QP solves per call; each integrates a full step (dt = 1), two are enough for targets a few
         centimetres away (sim-facts: 0.47 ms per label with two).
     damping: Levenberg-Marquardt damping of the QP (regularizes near singularities).
@@ -51,6 +55,7 @@ class IKSettings:
     orientation_cost: float = 0.3
     posture_cost: float = 1e-3
     roll_posture_cost: float = 3e-2
+    wrist_rotate_posture_cost: float | None = None
     iterations: int = 2
     damping: float = 1e-4
 
@@ -83,7 +88,9 @@ class BimanualIK:
         for arm in ARMS:
             # Arm joints precede the objects' free joints: dof index = qpos index.
             cost[ARM_QPOS[arm]] = settings.posture_cost
-            cost[ARM_QPOS[arm][[3, 5]]] = settings.roll_posture_cost
+            cost[ARM_QPOS[arm][3]] = settings.roll_posture_cost
+            if settings.wrist_rotate_posture_cost is not None:
+                cost[ARM_QPOS[arm][5]] = settings.wrist_rotate_posture_cost
         self.posture_task = mink.PostureTask(model, cost=cost)
         if posture is None:
             from lerobot_dagger.envs.aloha.tasks import START_ARM_POSE

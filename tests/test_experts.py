@@ -1,0 +1,203 @@
+"""Closed-loop scripted experts: Markov property, success, recovery, batching, seeded noise, bad input.
+
+Real physics throughout; episodes stop at success, so the file runs in well under a minute on 2 cores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from lerobot_dagger.envs import EPISODE_LENGTH, make_env
+from lerobot_dagger.envs.aloha.experts import ArmPhase, ExpertPhase, make_expert
+
+TASKS = ("transfer_cube", "insertion")
+#: Index of each task's dropping arm's gripper in the 14-D action (right arm in both tasks).
+RIGHT_GRIPPER = 13
+
+
+@pytest.fixture(scope="module", params=TASKS)
+def task(request):
+    return request.param
+
+
+@pytest.fixture(scope="module")
+def env_expert(task):
+    env = make_env(task)
+    yield env, make_expert(task)
+    env.close()
+
+
+def _run(env, expert, state_fn=None, steps=EPISODE_LENGTH, start=0):
+    """Step `env` with the expert until success; returns (success, steps taken, actions)."""
+    u = env.unwrapped
+    actions = []
+    for t in range(start, steps):
+        a = expert.act(u.get_state())
+        if state_fn is not None:
+            a = state_fn(t, a)
+        actions.append(a)
+        _, _, terminated, _, info = env.step(a)
+        if info["is_success"]:
+            return True, t + 1, np.array(actions)
+    return False, steps, np.array(actions)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_success_from_reset_and_actions_in_space(env_expert, seed):
+    env, expert = env_expert
+    env.reset(seed=seed)
+    success, steps, actions = _run(env, expert)
+    assert success, f"expert failed on seed {seed}"
+    space = env.unwrapped.action_space
+    assert actions.shape[1:] == (14,)
+    assert all(space.contains(a.astype(np.float32)) for a in actions)
+
+
+def test_same_state_through_two_histories_gets_same_label(task):
+    env_a, env_b = make_env(task), make_env(task)
+    expert = make_expert(task)
+    ua, ub = env_a.unwrapped, env_b.unwrapped
+    env_a.reset(seed=3)
+    for _ in range(40):
+        env_a.step(expert.act(ua.get_state()))
+    state = ua.get_state()
+    # Another history: other objects, other (random) arm motions, then the same snapshot restored.
+    env_b.reset(seed=11)
+    rng = np.random.default_rng(0)
+    for _ in range(15):
+        env_b.step(ua.action_space.sample() * 0 + rng.uniform(ua.action_space.low, ua.action_space.high) * 0.2)
+    ub.set_state(state)
+    same = ub.get_state()
+    first = expert.act(state)
+    # Label other states in between: no hidden memory may carry over.
+    expert.label([ub.get_state() for _ in range(2)])
+    env_b.step(first)
+    expert.act(ub.get_state())
+    np.testing.assert_array_equal(expert.act(same), first)
+    np.testing.assert_array_equal(make_expert(task).act(same), first)
+    assert expert.phase(state) == expert.phase(same)
+    env_a.close(), env_b.close()
+
+
+def test_batched_labels_match_single(env_expert):
+    env, expert = env_expert
+    u = env.unwrapped
+    env.reset(seed=2)
+    states = []
+    for _ in range(30):
+        states.append(u.get_state())
+        env.step(expert.act(states[-1]))
+    labels = expert.label(states)
+    assert labels.shape == (30, 14) and labels.dtype == np.float64
+    np.testing.assert_array_equal(labels, np.stack([expert.act(s) for s in states]))
+    assert expert.label([]).shape == (0, 14)
+
+
+def test_phase_is_readable(env_expert):
+    env, expert = env_expert
+    env.reset(seed=0)
+    phase = expert.phase(env.unwrapped.get_state())
+    assert isinstance(phase, ExpertPhase) and isinstance(phase.right, ArmPhase)
+    assert phase.right is ArmPhase.REACH
+
+
+def _hold_then_drop(task, seed, drop_steps=20):
+    """Run the expert until the right arm carries its object in the air, then force its gripper open."""
+    env = make_env(task)
+    expert = make_expert(task)
+    u = env.unwrapped
+    env.reset(seed=seed)
+    obj = 16  # first object's qpos: cube / peg position
+    dropped_at = None
+    t = 0
+    while t < EPISODE_LENGTH:
+        state = u.get_state()
+        a = expert.act(state)
+        if dropped_at is None and expert.phase(state).right is ArmPhase.CARRY and state.qpos[obj + 2] > 0.08:
+            dropped_at = t
+        if dropped_at is not None and t < dropped_at + drop_steps:
+            a[RIGHT_GRIPPER] = 1.0  # operator error: let go
+        _, _, _, _, info = env.step(a)
+        t += 1
+        if dropped_at is not None and t == dropped_at + drop_steps:
+            break
+    return env, expert, dropped_at, t
+
+
+def test_recovers_from_dropped_object(task):
+    env, expert, dropped_at, t = _hold_then_drop(task, seed=4)
+    assert dropped_at is not None, "expert never carried the object"
+    u = env.unwrapped
+    # Let the object land: it must actually have been dropped.
+    for _ in range(10):
+        env.step(expert.act(u.get_state()))
+    assert u.data.qpos[18] < 0.05, "object was not dropped"
+    success, _, _ = _run(env, expert, steps=EPISODE_LENGTH + 200, start=t + 10)
+    assert success, f"no recovery after a drop at step {dropped_at}"
+    env.close()
+
+
+def test_noise_is_seeded(task):
+    env = make_env(task)
+    u = env.unwrapped
+    env.reset(seed=0)
+    state = u.get_state()
+    a1 = [make_expert(task, noise_std=0.05, seed=7) for _ in range(2)]
+    seq = [[e.act(state) for _ in range(3)] for e in a1]
+    np.testing.assert_array_equal(seq[0], seq[1])
+    other = make_expert(task, noise_std=0.05, seed=8).act(state)
+    assert not np.array_equal(other, seq[0][0])
+    clean = make_expert(task).act(state)
+    assert not np.array_equal(seq[0][0], clean)
+    np.testing.assert_array_equal(a1[0].label([state])[0], clean)  # labels stay clean
+    space = u.action_space
+    assert all(space.contains(a.astype(np.float32)) for a in seq[0])
+    env.close()
+
+
+def test_delay_and_skill(task):
+    env = make_env(task)
+    u = env.unwrapped
+    env.reset(seed=0)
+    delayed, clean = make_expert(task, delay_steps=2), make_expert(task)
+    states, outs = [], []
+    for _ in range(5):
+        states.append(u.get_state())
+        outs.append(delayed.act(states[-1]))
+        env.step(clean.act(states[-1]))
+    for i in range(5):
+        np.testing.assert_array_equal(outs[i], clean.act(states[max(0, i - 2)]))
+    delayed.reset()
+    np.testing.assert_array_equal(delayed.act(states[4]), clean.act(states[4]))
+    # A slower operator moves its tool targets less per step.
+    slow = make_expert(task, skill=0.5, seed=0).label([states[0]])[0]
+    fast = clean.act(states[0])
+    q0 = states[0].qpos
+    assert np.abs(slow[7:13] - q0[8:14]).sum() < np.abs(fast[7:13] - q0[8:14]).sum()
+    env.close()
+
+
+def test_bad_input_raises_clearly():
+    cube, ins = make_env("transfer_cube"), make_env("insertion")
+    cube.reset(seed=0), ins.reset(seed=0)
+    expert = make_expert("transfer_cube")
+    with pytest.raises(ValueError, match="insertion"):
+        expert.act(ins.unwrapped.get_state())
+    state = cube.unwrapped.get_state()
+    with pytest.raises(ValueError, match="shape"):
+        expert.act(dataclasses.replace(state, physics=state.physics[:-1]))
+    with pytest.raises(ValueError, match="non-finite"):
+        expert.act(dataclasses.replace(state, physics=np.full_like(state.physics, np.nan)))
+    with pytest.raises(TypeError, match="SimState"):
+        expert.act(state.qpos)
+    with pytest.raises(TypeError, match="sequence"):
+        expert.label(state)
+    with pytest.raises(ValueError, match="Unknown task"):
+        make_expert("transfer_cub")
+    for bad in ({"noise_std": -1.0}, {"delay_steps": 1.5}, {"skill": 0.0}, {"skill": 1.5}):
+        with pytest.raises(ValueError):
+            make_expert("insertion", **bad)
+    cube.close(), ins.close()
