@@ -1,0 +1,122 @@
+"""Recorder overhead on a state-only collection loop, and video encoding speed of camera streams.
+
+    MUJOCO_GL=egl HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 python benchmarks/recorder_overhead.py \
+        [--episodes 6] [--steps 400] [--video-frames 100] [--codecs libsvtav1,h264]
+
+Part 1 runs the same loop (reset, `steps` env steps with a smooth action, frame building) without recording and
+with `DaggerRecorder` (background and synchronous saving), side by side, and reports wall time and overhead; the
+recorded time includes `close()`, i.e. until every episode is durable. Part 2 records `video-frames` frames of one
+240×320 camera per codec and reports encode throughput (frames / s of `save_episode`+`flush`, PNG staging
+included) against the 50 fps real-time bar.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_dagger import schema
+from lerobot_dagger.envs import make_env
+from lerobot_dagger.recorder import DaggerRecorder, EpisodeMeta
+
+
+def dagger_cols(a: np.ndarray, t: int) -> dict:
+    exp = 100 <= t < 150
+    return {"action": a, "intervention": np.array([exp]), "control_source": np.array([int(exp)]),
+            "expert_labeled": np.array([exp]), "policy_action": a,
+            "expert_action": a if exp else np.full(14, np.nan, np.float32), "executed_action": a,
+            "gate_score": np.array([0.1], np.float32), "segment": np.array([0])}
+
+
+def run_loop(env, episodes: int, steps: int, rec: DaggerRecorder | None, features: dict) -> float:
+    t0 = time.perf_counter()
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=ep)
+        q0 = obs["agent_pos"].astype(np.float32)
+        for t in range(steps):
+            a = q0 + np.float32(0.05 * np.sin(t / 20))
+            if rec is not None:
+                rec.add_frame({**schema.observation_to_frame(obs, features), **dagger_cols(a, t)})
+            obs, *_ = env.step(a)
+        if rec is not None:
+            rec.save_episode(EpisodeMeta(round=1, strategy="bench", seed=ep, success=False))
+    if rec is not None:
+        rec.close()
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=6)
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--video-frames", type=int, default=100)
+    ap.add_argument("--codecs", default="libsvtav1,h264")
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="rec_bench_"))
+    try:
+        env = make_env("transfer_cube", obs_type="state")
+        feats = {**schema.observation_features(7), **schema.dagger_features()}
+        run_loop(env, 1, 50, None, feats)  # warm-up (imports, JIT-free but caches)
+        res = {}
+        for name in ("baseline", "background", "baseline", "sync"):
+            rec = None
+            if name != "baseline":
+                rec = DaggerRecorder.create(tmp / f"{name}_{time.time_ns()}", repo_id="local/bench", fps=50,
+                                            features=feats, task="cube", background=(name == "background"))
+            dt = run_loop(env, args.episodes, args.steps, rec, feats)
+            res.setdefault(name, []).append(dt)
+        base = min(res["baseline"])
+        print(f"state-only loop, {args.episodes} episodes x {args.steps} steps "
+              f"(baseline runs: {', '.join(f'{v:.2f}' for v in res['baseline'])} s)")
+        for name in ("baseline", "background", "sync"):
+            dt = min(res[name])
+            print(f"  {name:<11} {dt:7.2f} s  {dt / args.episodes * 1e3:7.0f} ms/episode  overhead {100 * (dt / base - 1):+6.1f} %")
+        env.close()
+
+        cam_env = make_env("transfer_cube", obs_type="pixels_agent_pos", cameras=["top"],
+                           observation_height=240, observation_width=320)
+        obs, _ = cam_env.reset(seed=0)
+        q0 = np.asarray(obs["agent_pos"], np.float32)
+        imgs = []  # real, moving camera frames, rendered before the timed part
+        for t in range(args.video_frames):
+            imgs.append(np.array(obs["pixels"]["top"] if "pixels" in obs else obs["top"]))
+            obs, *_ = cam_env.step(q0 + np.float32(0.3 * np.sin(t / 10)))
+        vfeats = {**schema.observation_features(None, {"top": (240, 320)}), **schema.dagger_features()}
+        print(f"video: {args.video_frames} frames of one 240x320 camera (real time = 50 fps)")
+        for codec in [c for c in args.codecs.split(",") if c]:
+            try:
+                rec = DaggerRecorder.create(tmp / f"vid_{codec}", repo_id="local/bench", fps=50, features=vfeats,
+                                            task="cube", background=False, vcodec=codec)
+                t0 = time.perf_counter()
+                for t in range(args.video_frames):
+                    rec.add_frame({"observation.state": q0, "observation.images.top": imgs[t], **dagger_cols(q0, t)})
+                t1 = time.perf_counter()
+                rec.save_episode(EpisodeMeta())
+                rec.close()
+                t2 = time.perf_counter()
+                size = sum(p.stat().st_size for p in (tmp / f"vid_{codec}/videos").rglob("*.mp4"))
+                print(f"  {codec:<10} save+encode {t2 - t1:6.2f} s = {args.video_frames / (t2 - t1):6.1f} fps "
+                      f"(buffering {1e3 * (t1 - t0) / args.video_frames:.1f} ms/frame), mp4 {size / 1e3:.0f} kB")
+            except Exception as e:  # noqa: BLE001  (report codecs this FFmpeg build lacks, keep going)
+                print(f"  {codec:<10} failed: {e!r}"[:200])
+        img_feats = {**schema.observation_features(None, {"top": (240, 320)}, use_videos=False), **schema.dagger_features()}
+        rec = DaggerRecorder.create(tmp / "img", repo_id="local/bench", fps=50, features=img_feats, task="cube",
+                                    background=False, use_videos=False)
+        t1 = time.perf_counter()
+        for t in range(args.video_frames):
+            rec.add_frame({"observation.state": q0, "observation.images.top": imgs[t], **dagger_cols(q0, t)})
+        rec.save_episode(EpisodeMeta())
+        rec.close()
+        t2 = time.perf_counter()
+        print(f"  {'png-image':<10} save {t2 - t1:6.2f} s = {args.video_frames / (t2 - t1):6.1f} fps (use_videos=False)")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
