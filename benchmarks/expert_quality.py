@@ -1,0 +1,158 @@
+"""Quality of the closed-loop scripted experts (issue 3): success from reset, recovery, label cost, action space.
+
+What it measures, per task (real physics, no rendering, one process):
+
+1. Success from reset: `env.reset(seed=s)` for s in [seed0, seed0 + N), the expert acts until `is_success` or
+   400 steps.
+2. Recovery: from off-distribution states. For seed s (from reset(seed=s)), a perturbing policy runs for
+   k ~ U{50..150} steps (k from `np.random.default_rng(s)`): even seeds "noisy expert" (expert actions plus
+   N(0, 0.25 rad) noise on every dimension, the gripper noise in normalized units), odd seeds "random joint
+   targets" (a new uniform target within 30% of the action range around the start pose every 25 steps, random
+   gripper). Then the clean expert takes over for a full 400-step budget. A handed-over state counts as
+   unrecoverable when an object is outside the reachable workspace (x ∉ [-0.3, 0.3], y ∉ [0.25, 0.75] or
+   below the table) or the perturbation made the physics unstable; it counts as "already solved" when the
+   task was already successful at hand-over. Recovery success is over the recoverable, unsolved states.
+3. Label cost: wall time of every `expert.act(state)` call of part 1 (p50 / p95, ms).
+4. Action space: every expert action of parts 1 and 2 is checked against `env.unwrapped.action_space`.
+
+Usage:
+    MUJOCO_GL=egl python benchmarks/expert_quality.py [--seeds 200] [--tasks transfer_cube insertion]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from tqdm import tqdm
+
+from lerobot_dagger.envs import EPISODE_LENGTH, make_env
+from lerobot_dagger.envs.aloha.experts import make_expert
+from lerobot_dagger.envs.aloha.tasks import START_ARM_POSE
+
+TASKS = ("transfer_cube", "insertion")
+#: Perturbation settings (see the module docstring).
+NOISE_STD = 0.25
+RANDOM_TARGET_FRACTION = 0.3
+RANDOM_TARGET_PERIOD = 25
+PERTURB_STEPS = (50, 150)
+
+
+def start_action() -> np.ndarray:
+    """The 14-D action that holds the start pose (gripper normalized opening of the start finger slide)."""
+    a = np.concatenate([START_ARM_POSE[0:6], [0.1], START_ARM_POSE[8:14], [0.1]])
+    return a
+
+
+def in_space(space, action) -> bool:
+    return bool(space.contains(np.asarray(action, dtype=np.float32)))
+
+
+def run_expert(env, expert, steps, times=None) -> tuple[bool, int]:
+    """Expert acts until success or `steps`; returns (success, actions outside the action space)."""
+    u = env.unwrapped
+    outside = 0
+    for _ in range(steps):
+        state = u.get_state()
+        t0 = time.perf_counter()
+        action = expert.act(state)
+        if times is not None:
+            times.append(time.perf_counter() - t0)
+        outside += not in_space(u.action_space, action)
+        _, _, _, _, info = env.step(action)
+        if info["is_success"]:
+            return True, outside
+    return False, outside
+
+
+def objects_reachable(qpos: np.ndarray, n_objects: int) -> bool:
+    for i in range(n_objects):
+        x, y, z = qpos[16 + 7 * i : 19 + 7 * i]
+        if not (-0.3 <= x <= 0.3 and 0.25 <= y <= 0.75 and z > -0.01):
+            return False
+    return True
+
+
+def perturb(env, expert, seed: int) -> tuple[str, int]:
+    """Run the perturbing policy; returns (outcome, steps), outcome in {'ok', 'solved', 'unrecoverable'}."""
+    u = env.unwrapped
+    rng = np.random.default_rng(seed)
+    steps = int(rng.integers(PERTURB_STEPS[0], PERTURB_STEPS[1] + 1))
+    low, high = u.action_space.low.astype(np.float64), u.action_space.high.astype(np.float64)
+    center, half = start_action(), RANDOM_TARGET_FRACTION * (high - low) / 2
+    target = center
+    info = {"is_success": False}
+    try:
+        for t in range(steps):
+            if seed % 2 == 0:
+                action = expert.act(u.get_state()) + rng.normal(0.0, NOISE_STD, size=14)
+            else:
+                if t % RANDOM_TARGET_PERIOD == 0:
+                    target = center + rng.uniform(-half, half)
+                    target[[6, 13]] = rng.uniform(0.0, 1.0, size=2)
+                action = target
+            _, _, _, _, info = env.step(np.clip(action, low, high))
+    except RuntimeError:  # unstable physics (the env raises on bad qacc)
+        return "unrecoverable", steps
+    n_objects = 1 if u.task.name == "transfer_cube" else 2
+    if not objects_reachable(u.data.qpos, n_objects):
+        return "unrecoverable", steps
+    if info["is_success"]:
+        return "solved", steps
+    return "ok", steps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, default=200, help="episodes per task and measurement")
+    parser.add_argument("--seed0", type=int, default=0, help="first seed")
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    args = parser.parse_args()
+    seeds = range(args.seed0, args.seed0 + args.seeds)
+
+    print(__doc__.split("Usage:")[0].strip())
+    print()
+    for task in args.tasks:
+        env = make_env(task)
+        expert = make_expert(task)
+        times: list[float] = []
+        outside = 0
+        reset_ok = []
+        for s in tqdm(seeds, desc=f"{task}: from reset", leave=False):
+            env.reset(seed=s)
+            ok, out = run_expert(env, expert, EPISODE_LENGTH, times)
+            reset_ok.append(ok)
+            outside += out
+        outcomes = {"ok": 0, "solved": 0, "unrecoverable": 0}
+        recovered = 0
+        failed_recovery = []
+        for s in tqdm(seeds, desc=f"{task}: recovery", leave=False):
+            env.reset(seed=s)
+            outcome, _ = perturb(env, expert, s)
+            outcomes[outcome] += 1
+            if outcome == "ok":
+                ok, out = run_expert(env, expert, EPISODE_LENGTH)
+                recovered += ok
+                outside += out
+                if not ok:
+                    failed_recovery.append(s)
+        env.close()
+
+        n = len(seeds)
+        ms = 1000 * np.asarray(times)
+        failed_reset = [s for s, ok in zip(seeds, reset_ok, strict=True) if not ok]
+        rec_n = outcomes["ok"]
+        print(f"== {task} ({n} seeds from {args.seed0})")
+        print(f"  success from reset:   {sum(reset_ok)}/{n} = {100 * np.mean(reset_ok):.1f}%  failed seeds: {failed_reset}")
+        print(
+            f"  recovery:             {recovered}/{rec_n} = {100 * recovered / max(rec_n, 1):.1f}% of recoverable states; "
+            f"unrecoverable {outcomes['unrecoverable']}/{n} = {100 * outcomes['unrecoverable'] / n:.1f}%, "
+            f"already solved {outcomes['solved']}/{n}; failed seeds: {failed_recovery}"
+        )
+        print(f"  label cost (act):     p50 {np.percentile(ms, 50):.3f} ms, p95 {np.percentile(ms, 95):.3f} ms over {len(ms)} calls")
+        print(f"  actions outside action_space: {outside}")
+
+
+if __name__ == "__main__":
+    main()
