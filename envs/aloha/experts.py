@@ -36,7 +36,7 @@ import numpy as np
 from lerobot_dagger.envs.aloha.env import ACTION_DIM, GRIPPER_INDICES, SimState, _STATE_SPEC
 from lerobot_dagger.envs.aloha.ik import ARM_QPOS, ARMS, BimanualIK, IKSettings
 from lerobot_dagger.envs.aloha.scene import load_model
-from lerobot_dagger.envs.aloha.tasks import get_task, normalize_gripper_position
+from lerobot_dagger.envs.aloha.tasks import START_ARM_POSE, get_task, normalize_gripper_position
 
 __all__ = ["ArmPhase", "Expert", "ExpertPhase", "InsertionExpert", "TransferCubeExpert", "make_expert"]
 
@@ -51,6 +51,12 @@ SLIDE_SETTLED = 0.02
 #: sim-facts: limiting targets to ~1.5 cm/step avoided the instabilities of full jumps.
 MAX_STEP_POS = 0.015
 MAX_STEP_ROT = 0.04
+#: HOME thresholds (rad): |waist|, |forearm roll|, |wrist rotate| beyond these, or shoulder / elbow / wrist
+#: angle within 0.05 rad of a limit; and the joint-space step (rad per 50 Hz step) back to the start pose.
+HOME_WAIST = 1.0
+HOME_FOREARM_ROLL = 1.6
+HOME_WRIST_ROTATE = 2.8
+HOME_STEP = 0.15
 #: Tool within this distance (m) of its grasp point: close the gripper.
 GRASP_TOL = 0.012
 #: Height (m) above the object of the pre-grasp hover pose.
@@ -129,6 +135,9 @@ class ArmPhase(enum.IntEnum):
     ENGAGE: moves straight in along that line (left fingers around the cube; peg into the socket).
     RELEASE: opens the gripper (transfer: right arm once the left arm holds the cube).
     RETREAT: moves the open gripper away from the object.
+    HOME: the arm is far from any posture the task needs (waist turned away, a joint at its limit, wound-up
+        rolls; e.g. after random joint targets) where differential IK would stall: it moves back towards the
+        start pose in joint space, then the task phases take over again.
     """
 
     IDLE = 0
@@ -141,6 +150,7 @@ class ArmPhase(enum.IntEnum):
     ENGAGE = 7
     RELEASE = 8
     RETREAT = 9
+    HOME = 10
 
 
 class ExpertPhase(NamedTuple):
@@ -158,6 +168,8 @@ class _Plan:
     pos: np.ndarray
     rot: np.ndarray
     gripper: float
+    #: (6,) joint targets that bypass the IK (HOME only).
+    joints: np.ndarray | None = None
 
 
 class Expert:
@@ -241,7 +253,8 @@ class Expert:
 
     def phase(self, state: SimState) -> ExpertPhase:
         """Both arms' phases in `state` (for gating and visualisation)."""
-        plans = self._plan(self._read(state))
+        self._restore(state)
+        plans = self._plans(self._read(state))
         return ExpertPhase(plans["left"].phase, plans["right"].phase)
 
     def reset(self) -> None:
@@ -309,7 +322,7 @@ class Expert:
     def _action(self, state: SimState, *, jitter: float) -> np.ndarray:
         self._restore(state)
         readings = self._read(state)
-        plans = self._plan(readings)
+        plans = self._plans(readings)
         max_pos, max_rot = MAX_STEP_POS * self.skill, MAX_STEP_ROT * self.skill
         targets = {}
         for arm in ARMS:
@@ -323,9 +336,25 @@ class Expert:
         for i, arm in enumerate(ARMS):
             # Gravity feed-forward: a position actuator holds q only if ctrl = q + qfrc_bias / kp.
             bias = self.data.qfrc_bias[self._arm_dof[arm]]
-            action[7 * i : 7 * i + 6] = q[ARM_QPOS[arm]] + bias / self._kp[arm]
+            joints = q[ARM_QPOS[arm]] if plans[arm].joints is None else plans[arm].joints
+            action[7 * i : 7 * i + 6] = joints + bias / self._kp[arm]
             action[GRIPPER_INDICES[i]] = plans[arm].gripper
         return action
+
+    def _plans(self, r: dict) -> dict[str, _Plan]:
+        """The task's plans, with HOME overriding an arm whose joints are far out of the task's postures."""
+        plans = self._plan(r)
+        q = self.data.qpos
+        lo, hi = self.model.jnt_range[:, 0], self.model.jnt_range[:, 1]
+        for arm in ARMS:
+            idx = ARM_QPOS[arm]
+            qa = q[idx]
+            at_limit = np.any((qa[[1, 2, 4]] < lo[idx][[1, 2, 4]] + 0.05) | (qa[[1, 2, 4]] > hi[idx][[1, 2, 4]] - 0.05))
+            if abs(qa[0]) > HOME_WAIST or abs(qa[3]) > HOME_FOREARM_ROLL or abs(qa[5]) > HOME_WRIST_ROTATE or at_limit:
+                home = START_ARM_POSE[idx]
+                step = np.clip(home - qa, -HOME_STEP * self.skill, HOME_STEP * self.skill)
+                plans[arm] = _Plan(ArmPhase.HOME, r[arm]["pos"], r[arm]["rot"], OPEN, joints=qa + step)
+        return plans
 
     # -------------------------------------------------------------------------------------- shared pieces
     def _pick_plan(
