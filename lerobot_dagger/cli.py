@@ -12,6 +12,10 @@ import sys
 
 #: name → (module:function, one-line help). One line here per subcommand.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("lerobot_dagger.loop:main", "Run the DAgger loop: demos, then rounds of collect / retrain / evaluate"),
+    "record-demos": ("lerobot_dagger.steps:record_demos_main", "Record expert demonstrations into a LeRobot dataset"),
+    "collect": ("lerobot_dagger.steps:collect_main", "Collect one round of corrections with a policy and a strategy"),
+    "eval": ("lerobot_dagger.steps:eval_main", "Success rate (Wilson 95%) of a checkpoint on held-out seeds"),
     "rollout": ("lerobot_dagger.rollout:main", "Roll out both scenes for a few steps and save PNG frames"),
     "info": ("lerobot_dagger.rounds:main", "Per-round table of a DAgger dataset (episodes, frames, labels, interventions, success)"),
     "viz": ("lerobot_dagger.rerun_view:main", "Show a dataset episode / round in rerun (interventions, gate, overlays)"),

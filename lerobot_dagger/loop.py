@@ -7,7 +7,7 @@ from round r-1's checkpoint or from scratch, and is evaluated on held-out seeds 
 
 Layout of `output_dir`::
 
-    config.yaml            the resolved config
+    config.json            the resolved config (`--config_path` accepts it)
     dataset/               LeRobotDataset v3 (+ meta/dagger_episodes.parquet, the per-episode table)
     train/round_XX/        LeRobot training run of round XX (checkpoints/last/pretrained_model)
     metrics.jsonl          one JSON object per completed round
@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import draccus
+import lerobot.policies  # noqa: F401  (registers the `act`, `diffusion`, ... policy config types for draccus)
 from lerobot.configs.policies import PreTrainedConfig
 from tqdm import tqdm
 
@@ -141,6 +142,17 @@ class RunConfig:
         return schema.observation_features(env_dim, cams, use_videos=self.use_videos) | schema.dagger_features()
 
 
+def save_config(cfg: RunConfig, path: Path) -> None:
+    """Write `cfg` as JSON (enum fields of LeRobot's policy configs do not round-trip through YAML)."""
+    with draccus.config_type("json"), open(path, "w") as f:
+        draccus.dump(cfg, f, indent=2)
+
+
+def load_config(path: Path, args: list[str] | None = None) -> RunConfig:
+    with draccus.config_type("json" if Path(path).suffix == ".json" else "yaml"):
+        return draccus.parse(RunConfig, config_path=path, args=args or [])
+
+
 # ------------------------------------------------------------------------------------------------ collection
 def collect_round(
     dataset_root: Path,
@@ -155,13 +167,14 @@ def collect_round(
     use_videos: bool = True,
     num_envs: int = 1,
     repo_id: str = "local/dagger",
-    on_frame=None,
+    live=None,
 ) -> dict:
     """Roll out `seeds` under `strategy` and append them to the dataset as round `round_index`.
 
     Creates the dataset if needed (with `features`); an existing one must have the same features/fps. Seeds
     whose episode of this round is already recorded are skipped (so an interrupted round resumes). Returns the
-    round's counts (episodes, frames, labels, interventions, ...).
+    round's counts (episodes, frames, labels, interventions, ...). `live` (a `rerun_view.LiveView`) shows the
+    frames as they are recorded (streamed step by step with one env process, per finished episode with more).
     """
     from lerobot_dagger.envs.aloha.tasks import get_task
     from lerobot_dagger.recorder import DaggerRecorder, EpisodeMeta
@@ -187,17 +200,28 @@ def collect_round(
     from lerobot_dagger.strategies import make_strategy
 
     params = make_strategy(strategy, round_index).episode_params()
-    successes = 0
+    live_meta = {"round": round_index, "strategy": strategy.type, "params": params, "task": task.instruction}
+    stream = live is not None and num_envs == 1
+
+    def on_frame(frame, step):
+        if step == 0:
+            live.start_episode(live_meta)
+        live.log_frame(frame, step)
+
     with recorder:
-        for result in tqdm(iter_episodes(spec, todo, num_envs, on_frame=on_frame), total=len(todo),
+        for result in tqdm(iter_episodes(spec, todo, num_envs, on_frame=on_frame if stream else None), total=len(todo),
                            desc=f"round {round_index} collect ({strategy.type})", unit="ep"):
+            if live is not None and not stream:
+                for step, frame in enumerate(result.frames):
+                    on_frame(frame, step)
+            if live is not None:
+                live.end_episode(result.success)
             for frame in result.frames:
                 recorder.add_frame(frame)
             recorder.save_episode(EpisodeMeta(
                 round=round_index, strategy=strategy.type, strategy_params=params, checkpoint_path=checkpoint,
                 checkpoint_hash=ckpt_hash, seed=result.seed, success=result.success,
             ))
-            successes += result.success
     table = read_episode_table(dataset_root)
     rows = table[table["dagger_round"] == round_index]
     return {
@@ -230,7 +254,7 @@ def run(cfg: RunConfig) -> Path:
     if out.exists() and any(out.iterdir()) and not cfg.resume:
         raise FileExistsError(f"{out} exists; pass --resume=true to continue it or choose another --output_dir")
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(draccus.dump(cfg))
+    save_config(cfg, out / "config.json")
     progress = _read_progress(out)
     dataset_root = out / "dataset"
     features = cfg.features()
@@ -258,7 +282,7 @@ def run(cfg: RunConfig) -> Path:
             dataset_root, scene=cfg.scene, strategy=strategy, round_index=r, seeds=seeds,
             checkpoint=checkpoint if strategy.needs_policy else None, expert=cfg.expert, features=features,
             use_videos=cfg.use_videos, num_envs=cfg.num_envs, repo_id=f"local/{out.name}",
-            on_frame=(lambda frame, step: live.log_frame(frame, step)) if live and cfg.num_envs == 1 else None,
+            live=live,
         )
         train_dir = out / "train" / f"round_{r:02d}"
         if train_dir.exists():  # a kill during training: retrain the round from its start (deterministic)
@@ -309,6 +333,7 @@ def main() -> int:
             print(f"  round {m['round']}: success {m['success_rate']:.2f} [{m['success_ci_low']:.2f}, "
                   f"{m['success_ci_high']:.2f}] over {m['n_eval_episodes']} eps, {m['cumulative_expert_labels']} labels")
 
+    _main.__annotations__["cfg"] = RunConfig  # string annotations (PEP 563) are not resolved by parser.wrap
     _main()
     return 0
 

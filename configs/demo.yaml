@@ -1,0 +1,38 @@
+# The README's main job: a small simulated DAgger run on the embedded default (transfer cube, state observations,
+# a small ACT on CPU): 10 expert demos, then 2 rounds of beta-DAgger with 5 rollouts each, evaluated on 10
+# held-out seeds per round. Sized for <= 10 minutes on 2 cores.
+output_dir: outputs/demo
+task: transfer_cube
+obs_type: state
+episode_length: 400
+initial_demos: 10
+rounds: 2
+episodes_per_round: 5
+eval_episodes: 10
+seed: 0
+policy:
+  type: act
+  dim_model: 128
+  dim_feedforward: 512
+  n_heads: 4
+  n_encoder_layers: 2
+  n_decoder_layers: 1
+  n_vae_encoder_layers: 2
+  chunk_size: 20
+  n_action_steps: 10
+  optimizer_lr: 0.0003
+  pretrained_backbone_weights: null
+  push_to_hub: false
+  device: cpu
+strategy:
+  type: dagger
+  beta: 0.5
+  schedule: linear
+  slope: 0.25
+train:
+  steps: 800
+  batch_size: 32
+  warm_start: true
+  log_freq: 200
+  view:
+    mode: all

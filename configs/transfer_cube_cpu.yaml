@@ -1,0 +1,40 @@
+# Transfer cube, state observations, a small ACT on CPU (2 cores): 4 rounds of HG-DAgger after 20 demos.
+output_dir: outputs/transfer_cube_cpu
+task: transfer_cube
+obs_type: state
+episode_length: 400
+initial_demos: 20
+rounds: 4
+episodes_per_round: 10
+eval_episodes: 40
+seed: 0
+policy:
+  type: act
+  dim_model: 128
+  dim_feedforward: 512
+  n_heads: 4
+  n_encoder_layers: 2
+  n_decoder_layers: 1
+  n_vae_encoder_layers: 2
+  chunk_size: 20
+  n_action_steps: 10
+  optimizer_lr: 0.0003
+  pretrained_backbone_weights: null
+  push_to_hub: false
+  device: cpu
+strategy:
+  type: hg_dagger
+  threshold: 0.3
+  window: 3
+  release_threshold: 0.1
+  release_window: 5
+  min_takeover_steps: 10
+train:
+  steps: 2000
+  batch_size: 64
+  warm_start: true
+  log_freq: 200
+  view:
+    mode: weighted
+    onset_weight: 4.0
+    onset_window: 10

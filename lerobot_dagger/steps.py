@@ -1,0 +1,157 @@
+"""The loop's steps as commands of their own, for users who bring their own dataset or policy.
+
+    lerobot-dagger record-demos --task=transfer_cube --episodes=20 --root=data/cube
+    lerobot-dagger collect --root=data/cube --checkpoint=.../pretrained_model --strategy.type=hg_dagger --episodes=10
+    lerobot-dagger train --dataset_root=data/cube --policy.type=act ...        (lerobot_dagger.training)
+    lerobot-dagger eval --checkpoint=.../pretrained_model --task=transfer_cube --episodes=50
+
+Each is a draccus config parsed by `lerobot.configs.parser.wrap()` and a call into the library.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from lerobot_dagger import schema
+from lerobot_dagger.collect import ExpertSpec, SceneSpec
+from lerobot_dagger.errors import ConfigError
+from lerobot_dagger.strategies import BCConfig, HGDAggerConfig, StrategyConfig
+
+#: Seeds of `record-demos` / `collect` episodes start here unless `--seed` says otherwise; `eval` uses a
+#: disjoint range (`loop.EVAL_SEED_OFFSET`).
+DEFAULT_COLLECT_SEED = 0
+
+
+@dataclass
+class SceneArgs:
+    task: str = "transfer_cube"
+    obs_type: str = "state"
+    cameras: list[str] = field(default_factory=lambda: ["top"])
+    observation_height: int = 480
+    observation_width: int = 640
+    episode_length: int = 400
+
+    def spec(self) -> SceneSpec:
+        return SceneSpec(self.task, self.obs_type, tuple(self.cameras), self.observation_height, self.observation_width, self.episode_length)
+
+    def features(self, use_videos: bool) -> dict:
+        from lerobot_dagger.envs.aloha.tasks import get_task
+
+        if self.obs_type == "state":
+            return schema.observation_features(get_task(self.task).env_state_dim) | schema.dagger_features()
+        cams = {c: (self.observation_height, self.observation_width) for c in self.cameras}
+        return schema.observation_features(None, cams, use_videos=use_videos) | schema.dagger_features()
+
+
+@dataclass
+class RecordDemosConfig(SceneArgs):
+    """Record expert demonstrations (round 0) into a new or existing LeRobot dataset."""
+
+    root: Path | None = None
+    episodes: int = 10
+    seed: int = DEFAULT_COLLECT_SEED
+    round: int = 0
+    use_videos: bool = True
+    num_envs: int = 1
+    expert: ExpertSpec = field(default_factory=ExpertSpec)
+
+
+@dataclass
+class CollectConfig(SceneArgs):
+    """One round of corrections with a given policy checkpoint and strategy, appended as a new round."""
+
+    root: Path | None = None
+    checkpoint: str | None = None
+    strategy: StrategyConfig = field(default_factory=HGDAggerConfig)
+    episodes: int = 10
+    # Round index of the new episodes; None = one more than the dataset's highest round.
+    round: int | None = None
+    seed: int = DEFAULT_COLLECT_SEED
+    use_videos: bool = True
+    num_envs: int = 1
+    expert: ExpertSpec = field(default_factory=ExpertSpec)
+
+
+@dataclass
+class EvalConfig(SceneArgs):
+    """Success rate of a checkpoint with a Wilson 95% interval on held-out seeds."""
+
+    checkpoint: str | None = None
+    episodes: int = 50
+    seed: int = 0
+    num_envs: int = 1
+    device: str = "cpu"
+    # Write the result as JSON here (printed either way).
+    output: Path | None = None
+
+
+def record_demos(cfg: RecordDemosConfig) -> dict:
+    from lerobot_dagger.loop import collect_round, collection_seed
+
+    if cfg.root is None:
+        raise ConfigError("--root is required: the dataset folder to create or append to")
+    seeds = [collection_seed(cfg.seed, cfg.round, i) for i in range(cfg.episodes)]
+    return collect_round(
+        Path(cfg.root), scene=cfg.spec(), strategy=BCConfig(), round_index=cfg.round, seeds=seeds, checkpoint=None,
+        expert=cfg.expert, features=cfg.features(cfg.use_videos), use_videos=cfg.use_videos, num_envs=cfg.num_envs,
+        repo_id=f"local/{Path(cfg.root).name}",
+    )
+
+
+def collect(cfg: CollectConfig) -> dict:
+    from lerobot_dagger.loop import collect_round, collection_seed
+    from lerobot_dagger.rounds import read_episode_table
+
+    if cfg.root is None or not (Path(cfg.root) / "meta/info.json").exists():
+        raise ConfigError(f"--root must be an existing LeRobot dataset (record demos first), got {cfg.root}")
+    if cfg.strategy.needs_policy and cfg.checkpoint is None:
+        raise ConfigError(f"strategy {cfg.strategy.type!r} needs --checkpoint=<pretrained_model folder>")
+    table = read_episode_table(cfg.root)
+    round_index = cfg.round if cfg.round is not None else int(table["dagger_round"].max()) + 1 if len(table) else 0
+    seeds = [collection_seed(cfg.seed, round_index, i) for i in range(cfg.episodes)]
+    return collect_round(
+        Path(cfg.root), scene=cfg.spec(), strategy=cfg.strategy, round_index=round_index, seeds=seeds,
+        checkpoint=cfg.checkpoint, expert=cfg.expert, features=cfg.features(cfg.use_videos), use_videos=cfg.use_videos,
+        num_envs=cfg.num_envs,
+    ) | {"round": round_index}
+
+
+def evaluate_checkpoint(cfg: EvalConfig) -> dict:
+    from lerobot_dagger.evaluate import evaluate
+    from lerobot_dagger.loop import eval_seeds
+
+    if cfg.checkpoint is None:
+        raise ConfigError("--checkpoint=<pretrained_model folder> is required")
+    result = evaluate(cfg.checkpoint, cfg.spec(), eval_seeds(cfg.seed, cfg.episodes), num_envs=cfg.num_envs, device=cfg.device)
+    out = {"checkpoint": str(cfg.checkpoint), "task": cfg.task, **result.as_dict()}
+    if cfg.output is not None:
+        Path(cfg.output).write_text(json.dumps(out, indent=2))
+    return out
+
+
+def _wrapped(fn, config_cls):
+    from lerobot.configs import parser
+
+    @parser.wrap()
+    def entry(cfg: config_cls):  # noqa: ANN001 - draccus reads the annotation
+        print(json.dumps(fn(cfg), indent=2))
+
+    entry.__annotations__["cfg"] = config_cls
+    return entry
+
+
+def record_demos_main() -> int:
+    _wrapped(record_demos, RecordDemosConfig)()
+    return 0
+
+
+def collect_main() -> int:
+    _wrapped(collect, CollectConfig)()
+    return 0
+
+
+def eval_main() -> int:
+    _wrapped(evaluate_checkpoint, EvalConfig)()
+    return 0

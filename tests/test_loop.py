@@ -1,0 +1,197 @@
+"""The DAgger loop end to end (tiny, in-process, real physics / dataset / LeRobot trainer), resume, presets."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from lerobot.policies.act.configuration_act import ACTConfig
+
+from lerobot_dagger import schema
+from lerobot_dagger.collect import ExpertSpec, RolloutSpec, SceneSpec, iter_episodes, run_episode
+from lerobot_dagger.errors import ConfigError
+from lerobot_dagger.loop import RunConfig, TrainSettings, collection_seed, eval_seeds, load_config, run, save_config
+from lerobot_dagger.rounds import read_episode_table, round_table
+from lerobot_dagger.schema import ControlSource
+from lerobot_dagger.strategies import DAggerConfig, Decision, HGDAggerConfig, Strategy
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def tiny_act() -> ACTConfig:
+    return ACTConfig(
+        dim_model=32, dim_feedforward=64, n_heads=2, n_encoder_layers=1, n_decoder_layers=1, n_vae_encoder_layers=1,
+        chunk_size=5, n_action_steps=5, optimizer_lr=1e-3, pretrained_backbone_weights=None, push_to_hub=False,
+        device="cpu",
+    )
+
+
+def tiny_config(out: Path, **overrides) -> RunConfig:
+    base = dict(
+        output_dir=out, episode_length=20, initial_demos=2, rounds=1, episodes_per_round=2, eval_episodes=2,
+        policy=tiny_act(), strategy=DAggerConfig(beta=0.5), train=TrainSettings(steps=4, batch_size=4, log_freq=2),
+    )
+    return RunConfig(**(base | overrides))
+
+
+def frames_of(root: Path) -> pd.DataFrame:
+    return pd.concat(pd.read_parquet(p) for p in sorted((root / "data").rglob("*.parquet")))
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("run") / "dagger"
+    return run(tiny_config(out))
+
+
+def test_tiny_run_layout_counts_and_labels(tiny_run):
+    out = tiny_run
+    table = read_episode_table(out / "dataset")
+    rounds = round_table(table)
+    assert rounds["dagger_round"].tolist() == [0, 1] and rounds["episodes"].tolist() == [2, 2]
+    assert table.loc[table.dagger_round == 0, "strategy"].unique().tolist() == ["bc"]
+    assert table.loc[table.dagger_round == 1, "strategy"].unique().tolist() == ["dagger"]
+    assert table["seed"].tolist() == [collection_seed(0, 0, 0), collection_seed(0, 0, 1), collection_seed(0, 1, 0), collection_seed(0, 1, 1)]
+    assert set(table["seed"]).isdisjoint(eval_seeds(0, 100))
+
+    df = frames_of(out / "dataset")
+    r0, r1 = df[df.dagger_round == 0], df[df.dagger_round == 1]
+    # Demos: the expert acts, every frame is a label, no learner ran.
+    assert (r0.control_source == int(schema.ControlSource.EXPERT)).all() and r0.expert_labeled.all()
+    assert np.isnan(np.stack(r0.policy_action)).all()
+    # β-DAgger: every visited state labelled by the expert; the executed action is the expert's or the learner's.
+    assert r1.expert_labeled.all() and not r1.intervention.any()
+    act, expert, executed, proposal = (np.stack(r1[k]) for k in ("action", "expert_action", "executed_action", "policy_action"))
+    np.testing.assert_array_equal(act, expert)
+    from_expert = r1.control_source.to_numpy() == int(schema.ControlSource.BETA_EXPERT)
+    np.testing.assert_array_equal(executed[from_expert], expert[from_expert])
+    np.testing.assert_array_equal(executed[~from_expert], proposal[~from_expert])
+    assert 0.15 < from_expert.mean() < 0.85  # β = 0.5 over 40 steps
+
+    metrics = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [m["round"] for m in metrics] == [0, 1]
+    assert metrics[1]["cumulative_expert_labels"] == int(table.n_expert_labels.sum()) == 80
+    for m in metrics:
+        assert 0.0 <= m["success_ci_low"] <= m["success_rate"] <= m["success_ci_high"] <= 1.0
+        assert m["n_eval_episodes"] == 2 and m["train_steps"] == 4 and m["train_seconds"] > 0
+        assert (Path(m["checkpoint"]) / "model.safetensors").is_file()
+    assert (out / "success_vs_labels.png").stat().st_size > 0
+    assert load_config(out / "config.json").strategy.beta == 0.5
+
+
+def test_run_refuses_existing_output_without_resume(tiny_run):
+    with pytest.raises(FileExistsError, match="--resume=true"):
+        run(tiny_config(tiny_run))
+
+
+def test_handover_resets_the_learner_queue(tiny_run):
+    """With chunking, a handover drops the queued chunk: the learner re-plans right after every switch."""
+    from lerobot_dagger.collect import PolicyRunner
+
+    ckpt = json.loads((tiny_run / "progress.json").read_text())["checkpoints"]["1"]
+    runner = PolicyRunner(ckpt)
+    resets = []
+    original = runner.reset
+    runner.reset = lambda: (resets.append(True), original())[1]
+    scene = SceneSpec(episode_length=30)
+    env = scene.make_env()
+
+    class Alternating(Strategy):  # hands control back and forth every 4 steps
+        def reset(self, rng):
+            self.t = 0
+
+        def decide(self, policy_action, expert_action):
+            self.t += 1
+            expert = (self.t - 1) // 4 % 2 == 1
+            return Decision(ControlSource.EXPERT if expert else ControlSource.POLICY, labeled=expert, intervention=expert)
+
+    strategy = Alternating(HGDAggerConfig(), 1)
+    result = run_episode(env, 3, strategy=strategy, expert=ExpertSpec().make("transfer_cube"), policy=runner,
+                         features=schema.observation_features(7) | schema.dagger_features())
+    sources = [bool(f[schema.INTERVENTION][0]) for f in result.frames]
+    switches = sum(a != b for a, b in zip(sources, sources[1:]))
+    assert switches == 7
+    assert len(resets) == 1 + switches  # one reset at episode start, one per handover
+
+
+def test_parallel_collection_gives_identical_episodes(tiny_run):
+    ckpt = json.loads((tiny_run / "progress.json").read_text())["checkpoints"]["0"]
+    features = schema.observation_features(7) | schema.dagger_features()
+    spec = RolloutSpec(scene=SceneSpec(episode_length=15), strategy=DAggerConfig(beta=0.5), round_index=1,
+                       checkpoint=ckpt, features=features)
+    seeds = [11, 12, 13]
+    serial = list(iter_episodes(spec, seeds, num_envs=1))
+    parallel = list(iter_episodes(spec, seeds, num_envs=2))
+    assert [r.seed for r in parallel] == seeds
+    for a, b in zip(serial, parallel, strict=True):
+        assert a.length == b.length
+        for fa, fb in zip(a.frames, b.frames, strict=True):
+            for key in fa:
+                np.testing.assert_array_equal(fa[key], fb[key])
+
+
+def test_resume_after_kill(tmp_path):
+    """Kill `lerobot-dagger run` inside round 1; `--resume=true` finishes it without losing or redoing data."""
+    out = tmp_path / "killed"
+    cfg = tiny_config(out, rounds=2, episode_length=20, train=TrainSettings(steps=30, batch_size=4, log_freq=10))
+    cfg_path = tmp_path / "cfg.json"
+    save_config(cfg, cfg_path)
+    cmd = [sys.executable, "-m", "lerobot_dagger.cli", "run", f"--config_path={cfg_path}"]
+    env = os.environ | {"PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and proc.poll() is None:
+            progress = out / "progress.json"
+            if progress.exists() and json.loads(progress.read_text())["completed_rounds"] == [0]:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        time.sleep(1.0)  # inside round 1 (collecting or training)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    before = read_episode_table(out / "dataset")
+    assert (before.dagger_round == 0).sum() == 2
+    resumed = subprocess.run(cmd + ["--resume=true"], env=env, capture_output=True, text=True, timeout=400)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    table = read_episode_table(out / "dataset")
+    assert round_table(table)["episodes"].tolist() == [2, 2, 2]
+    assert table.seed.is_unique
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == [0, 1, 2]
+    assert "round 2: success" in resumed.stdout
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.yaml")), ids=lambda p: p.name)
+def test_every_preset_parses(path):
+    cfg = load_config(path)
+    cfg.validate()
+    assert cfg.policy.type in ("act", "diffusion") and cfg.policy.push_to_hub is False
+
+
+def test_bad_config_values():
+    with pytest.raises(ConfigError, match=r"beta must be in \[0, 1\], got 1.5"):
+        tiny_config(Path("/tmp/never"), strategy=DAggerConfig(beta=1.5)).validate()
+    with pytest.raises(ConfigError, match="Unknown task 'cube'"):
+        tiny_config(Path("/tmp/never"), task="cube").validate()
+    with pytest.raises(ConfigError, match="output_dir is required"):
+        tiny_config(None).validate()
+    with pytest.raises(ConfigError, match="initial_demos must be >= 1"):
+        tiny_config(Path("/tmp/never"), initial_demos=0).validate()
+    bad = subprocess.run([sys.executable, "-m", "lerobot_dagger.cli", "run", "--output_dir=/tmp/x", "--strategy.type=dagr"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "dagr" in bad.stderr
+    missing = subprocess.run([sys.executable, "-m", "lerobot_dagger.cli", "collect", "--root=/tmp/does-not-exist"],
+                             capture_output=True, text=True, timeout=120)
+    assert missing.returncode != 0 and "must be an existing LeRobot dataset" in missing.stderr

@@ -1,0 +1,101 @@
+"""Strategies: β schedules, β-mixing draws, the HG-DAgger gate, registry and config validation."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import draccus
+import numpy as np
+import pytest
+
+from lerobot_dagger.errors import ConfigError
+from lerobot_dagger.schema import ControlSource, Segment
+from lerobot_dagger.strategies import BCConfig, DAggerConfig, HGDAggerConfig, StrategyConfig, make_strategy
+
+
+def test_beta_schedules():
+    assert [DAggerConfig(beta=0.7).beta_at(r) for r in (1, 2, 5)] == [0.7, 0.7, 0.7]
+    lin = DAggerConfig(beta=0.8, schedule="linear", slope=0.3, beta_min=0.1)
+    assert [round(lin.beta_at(r), 6) for r in (1, 2, 3, 4)] == [0.8, 0.5, 0.2, 0.1]
+    exp = DAggerConfig(beta=0.8, schedule="exponential", decay=0.5)
+    assert [exp.beta_at(r) for r in (1, 2, 3)] == [0.8, 0.4, 0.2]
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"beta": 1.5}, r"beta must be in \[0, 1\], got 1.5"),
+        ({"beta": -0.1}, "beta must be in"),
+        ({"schedule": "cosine"}, "schedule must be one of"),
+        ({"schedule": "exponential", "decay": 0.0}, r"decay must be in \(0, 1\]"),
+        ({"beta": 0.3, "beta_min": 0.5}, "beta_min must be in"),
+    ],
+)
+def test_dagger_config_errors(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        make_strategy(DAggerConfig(**kwargs), 1)
+
+
+def test_beta_mixing_fraction_and_labels():
+    strategy = make_strategy(DAggerConfig(beta=0.3), 1)
+    strategy.reset(np.random.default_rng(0))
+    decisions = [strategy.decide(np.zeros(14), np.ones(14)) for _ in range(4000)]
+    expert = np.mean([d.source == ControlSource.BETA_EXPERT for d in decisions])
+    assert abs(expert - 0.3) < 0.03
+    assert all(d.labeled and not d.intervention for d in decisions)
+    again = make_strategy(DAggerConfig(beta=0.3), 1)
+    again.reset(np.random.default_rng(0))
+    assert [again.decide(None, np.ones(14)).source for _ in range(4000)] == [d.source for d in decisions]
+
+
+def test_bc_is_pure_demonstration():
+    strategy = make_strategy(BCConfig(), 0)
+    strategy.reset(np.random.default_rng(0))
+    d = strategy.decide(None, np.zeros(14))
+    assert d.source == ControlSource.EXPERT and d.labeled and not d.intervention
+    assert not BCConfig().needs_policy and DAggerConfig().needs_policy
+
+
+def test_hg_dagger_gate_takes_over_and_hands_back():
+    cfg = HGDAggerConfig(threshold=0.5, window=3, release_threshold=0.2, release_window=2, min_takeover_steps=4)
+    strategy = make_strategy(cfg, 1)
+    strategy.reset(np.random.default_rng(0))
+    expert = np.zeros(14)
+    far, near = np.full(14, 0.5), np.zeros(14)  # distance sqrt(14)*0.5 ≈ 1.87 vs 0
+    seq = [far, far, near, far, far, far, far, near, near, near, near, near, near, near]
+    out = [strategy.decide(p, expert) for p in seq]
+    control = [d.source == ControlSource.EXPERT for d in out]
+    # 2 far then a near resets the window; 3 far in a row → takeover at step 5; the expert keeps control for
+    # min_takeover_steps=4 steps (5-8) and hands back at step 9, after 2+ near steps in a row.
+    assert control == [False, False, False, False, False, True, True, True, True, False, False, False, False, False]
+    for d, c in zip(out, control, strict=True):
+        assert d.labeled == c and d.intervention == c
+        assert d.segment == (Segment.RECOVERY if c else Segment.NONE)
+    assert out[0].gate_score == pytest.approx(np.sqrt(14) * 0.5)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"threshold": 0.0}, "threshold must be > 0"),
+        ({"threshold": 0.2, "release_threshold": 0.3}, "release_threshold must be in"),
+        ({"window": 0}, "window must be >= 1"),
+    ],
+)
+def test_hg_dagger_config_errors(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        make_strategy(HGDAggerConfig(**kwargs), 1)
+
+
+def test_registry_and_cli_selection():
+    assert {"bc", "dagger", "hg_dagger"} <= set(StrategyConfig.get_known_choices())
+
+    @dataclass
+    class Holder:
+        strategy: StrategyConfig
+
+    parsed = draccus.parse(Holder, args=["--strategy.type=dagger", "--strategy.beta=0.2", "--strategy.schedule=linear"])
+    assert isinstance(parsed.strategy, DAggerConfig) and parsed.strategy.beta == 0.2
+    assert parsed.strategy.params()["type"] == "dagger"
+    with pytest.raises(SystemExit):  # draccus lists the known choices for an unknown name
+        draccus.parse(Holder, args=["--strategy.type=dagr"])
