@@ -65,6 +65,7 @@ __all__ = [
     "episodes_for_rounds",
     "frame_weights",
     "main",
+    "make_train_config",
     "train_policy",
 ]
 
@@ -369,6 +370,15 @@ class TrainingView(torch.utils.data.Dataset):
                     f"{meta.repo_id!r} lacks (features: {sorted(meta.features)})"
                 )
             self.label_start, self.label_end = _runs(self.expert_labeled, self.ep_start, self.ep_end)
+            # Fail here, not later inside train() when the sampler is built.
+            needs = [INTERVENTION] if self.config.mode == "weighted" else []
+            needs += [DAGGER_ROUND] if self.config.recency_decay is not None else []
+            lacking = [k for k in needs if k not in self._columns]
+            if lacking:
+                raise DatasetMismatchError(
+                    f"mode={self.config.mode!r} (recency_decay={self.config.recency_decay}) needs the per-frame "
+                    f"column(s) {lacking}, which {meta.repo_id!r} lacks"
+                )
         else:
             self.label_start, self.label_end = self.ep_start, self.ep_end
 
@@ -586,6 +596,45 @@ def _resolve_checkpoint(path: str | Path) -> Path:
 # --------------------------------------------------------------------------------------------------------------
 # The Python entry point
 # --------------------------------------------------------------------------------------------------------------
+def make_train_config(
+    dataset_root: Path,
+    *,
+    repo_id: str,
+    policy: PreTrainedConfig,
+    output_dir: Path,
+    steps: int,
+    batch_size: int,
+    episodes: list[int] | None,
+    seed: int,
+    num_workers: int,
+    log_freq: int,
+    save_freq: int,
+    job_name: str | None = None,
+):
+    """The `TrainPipelineConfig` `train_policy` hands to LeRobot: local root, no env eval, no Hub, no wandb.
+
+    Exposed so that a stock `lerobot_train.train(cfg)` run (e.g. the speed benchmark's baseline) uses exactly
+    the same settings. `policy` is used as is (set `push_to_hub=False` on it yourself).
+    """
+    from lerobot.configs.default import DatasetConfig
+    from lerobot.configs.train import TrainPipelineConfig
+
+    return TrainPipelineConfig(
+        dataset=DatasetConfig(repo_id=repo_id, root=str(dataset_root), episodes=episodes),
+        policy=policy,
+        output_dir=Path(output_dir),
+        job_name=job_name,
+        seed=seed,
+        num_workers=num_workers,
+        batch_size=batch_size,
+        steps=steps,
+        env_eval_freq=0,  # sim evaluation is the caller's business (lerobot_dagger's own eval loop)
+        log_freq=log_freq,
+        save_freq=save_freq,
+        save_checkpoint=True,
+    )
+
+
 def train_policy(
     dataset_root: str | Path,
     *,
@@ -633,8 +682,6 @@ def train_policy(
         DatasetMismatchError: the mode / rounds need columns the dataset lacks.
         FileExistsError: `output_dir` exists.
     """
-    from lerobot.configs.default import DatasetConfig
-    from lerobot.configs.train import TrainPipelineConfig
     import lerobot.scripts.lerobot_train as lt
 
     view = view or TrainingViewConfig()
@@ -669,19 +716,10 @@ def train_policy(
             view.mode,
         )
 
-    cfg = TrainPipelineConfig(
-        dataset=DatasetConfig(repo_id=repo_id, root=str(root), episodes=episodes),
-        policy=policy,
-        output_dir=output_dir,
+    cfg = make_train_config(
+        root, repo_id=repo_id, policy=policy, output_dir=output_dir, steps=steps, batch_size=batch_size,
+        episodes=episodes, seed=seed, num_workers=num_workers, log_freq=log_freq, save_freq=save_freq,
         job_name=f"dagger_{policy.type}_{view.mode}",
-        seed=seed,
-        num_workers=num_workers,
-        batch_size=batch_size,
-        steps=steps,
-        env_eval_freq=0,
-        log_freq=log_freq,
-        save_freq=save_freq,
-        save_checkpoint=True,
     )
     logger.info(
         "Training %s on %s (rounds=%s, %s episodes), mode=%s, %d steps × batch %d → %s",

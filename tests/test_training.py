@@ -8,7 +8,7 @@ than the chunk, a β-style expert label without intervention). Policies are tiny
 from __future__ import annotations
 
 import json
-import shutil
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -160,6 +160,9 @@ def test_view_items_equal_stock_items_in_all_mode(dataset_root, episodes, action
     assert len(view) == len(stock) and view.num_frames == stock.num_frames and view.meta is stock.meta
     for i in range(len(stock)):
         _assert_items_equal(stock[i], view[i], f"item {i}")
+    # DataLoader workers (spawn) receive the view pickled.
+    clone = pickle.loads(pickle.dumps(view))
+    _assert_items_equal(view[len(view) - 1], clone[len(view) - 1], "unpickled view")
 
 
 def test_view_items_equal_stock_items_with_images(tmp_path):
@@ -378,3 +381,25 @@ def test_cli_train(dataset_root, tmp_path, capsys):
     assert result["steps"] == 2 and result["num_frames"] == 50
     config = json.loads((Path(result["checkpoint_dir"]) / "config.json").read_text())
     assert config["type"] == "act" and config["dim_model"] == 32
+
+
+def test_plain_dataset_without_dagger_columns(tmp_path):
+    """A plain demo set (no DAgger columns) trains in mode "all"; the label modes and round selection refuse it."""
+    from lerobot.datasets import LeRobotDataset
+
+    features = observation_features(7) | {"action": dagger_features()["action"]}
+    ds = LeRobotDataset.create(repo_id=REPO_ID, root=tmp_path / "plain", fps=50, features=features, robot_type="aloha",
+                               use_videos=False)
+    rng = np.random.default_rng(0)
+    for _ in range(8):
+        ds.add_frame({"observation.state": rng.normal(size=14).astype(np.float32),
+                      "observation.environment_state": rng.normal(size=7).astype(np.float32),
+                      "action": rng.normal(size=14).astype(np.float32), "task": "t"})
+    ds.save_episode()
+    ds.finalize()
+    stock = _stock(tmp_path / "plain")
+    assert TrainingView(stock, TrainingViewConfig(mode="all")).frame_weights().sum() == 8
+    with pytest.raises(DatasetMismatchError, match="expert_labeled"):
+        TrainingView(stock, TrainingViewConfig(mode="labels"))
+    with pytest.raises(DatasetMismatchError, match="dagger_round"):
+        episodes_for_rounds(tmp_path / "plain", [0])
