@@ -8,6 +8,7 @@ inspection commands) from `sys.argv`.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 #: name → (module:function, one-line help). One line here per subcommand.
@@ -45,6 +46,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lerobot-dagger: unknown command {name!r}" + (f" (did you mean {hint[0]!r}?)" if hint else ""), file=sys.stderr)
         print(_usage(), file=sys.stderr)
         return 2
+    if not os.environ.get("DISPLAY"):
+        # Headless: MuJoCo's EGL backend renders offscreen; it must be chosen before mujoco is imported.
+        os.environ.setdefault("MUJOCO_GL", "egl")
     module, func = SUBCOMMANDS[name][0].split(":")
     # Subcommands parse sys.argv themselves (draccus' parser.wrap reads it), so present them their own argv.
     sys.argv = [f"lerobot-dagger {name}", *rest]
