@@ -195,3 +195,22 @@ def test_bad_config_values():
     missing = subprocess.run([sys.executable, "-m", "lerobot_dagger.cli", "collect", "--root=/tmp/does-not-exist"],
                              capture_output=True, text=True, timeout=120)
     assert missing.returncode != 0 and "must be an existing LeRobot dataset" in missing.stderr
+
+
+def test_hg_dagger_labels_only_under_expert_control(tiny_run):
+    from lerobot_dagger.collect import PolicyRunner
+    from lerobot_dagger.strategies import make_strategy
+
+    ckpt = json.loads((tiny_run / "progress.json").read_text())["checkpoints"]["1"]
+    strategy = make_strategy(HGDAggerConfig(threshold=0.02, window=2, release_threshold=0.02, release_window=1,
+                                            min_takeover_steps=3), 1)
+    result = run_episode(SceneSpec(episode_length=40).make_env(), 5, strategy=strategy,
+                         expert=ExpertSpec().make("transfer_cube"), policy=PolicyRunner(ckpt),
+                         features=schema.observation_features(7) | schema.dagger_features())
+    flags = np.array([f[schema.INTERVENTION][0] for f in result.frames])
+    assert flags.any() and not flags[0]  # the gate needs `window`=2 steps above threshold first
+    for f, expert_in_control in zip(result.frames, flags, strict=True):
+        assert f[schema.EXPERT_LABELED][0] == expert_in_control
+        np.testing.assert_array_equal(f[schema.EXECUTED_ACTION], f[schema.EXPERT_ACTION] if expert_in_control else f[schema.POLICY_ACTION])
+        np.testing.assert_array_equal(f[schema.ACTION], f[schema.EXECUTED_ACTION])
+        assert np.isfinite(f[schema.GATE_SCORE][0])

@@ -1,0 +1,52 @@
+"""DAgger family vs behaviour cloning per expert label, on one preset, side by side.
+
+Runs `lerobot-dagger run` once per strategy with the same preset, seeds, policy and training budget (round 0 is
+the same expert demonstrations for every strategy; `bc` then records more demonstrations per round, the others
+collect corrections), then prints per round: cumulative expert labels and held-out success with its Wilson 95%
+interval, and writes one comparison plot.
+
+Usage:
+    python benchmarks/dagger_vs_bc.py --config_path configs/transfer_cube_cpu.yaml \
+        --strategies bc hg_dagger dagger --out outputs/compare [--rounds 2 --steps 1000 ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from lerobot_dagger.loop import load_config, run
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config_path", type=Path, default=Path("configs/transfer_cube_cpu.yaml"))
+    parser.add_argument("--strategies", nargs="+", default=["bc", "hg_dagger", "dagger"])
+    parser.add_argument("--out", type=Path, default=Path("outputs/compare"))
+    parser.add_argument("--overrides", nargs="*", default=[], help="extra draccus overrides, e.g. --rounds=2")
+    args = parser.parse_args()
+
+    metrics = []
+    for strategy in args.strategies:
+        out = args.out / strategy
+        cfg = load_config(args.config_path, [f"--strategy.type={strategy}", f"--output_dir={out}", *args.overrides])
+        cfg.resume = out.exists()
+        run(cfg)
+        metrics.append(out / "metrics.jsonl")
+
+    from lerobot_dagger.plots import plot_runs
+
+    png = plot_runs(metrics, args.out / "dagger_vs_bc.png", title=f"{args.config_path.name}: success vs expert labels")
+    print(f"preset {args.config_path} overrides {args.overrides}; eval on held-out seeds, Wilson 95% intervals")
+    print(f"{'strategy':<12}{'round':>6}{'labels':>10}{'success':>10}{'95% CI':>16}")
+    for path in metrics:
+        for line in path.read_text().splitlines():
+            m = json.loads(line)
+            ci = f"[{m['success_ci_low']:.2f}, {m['success_ci_high']:.2f}]"
+            print(f"{m['strategy']:<12}{m['round']:>6}{m['cumulative_expert_labels']:>10}{m['success_rate']:>10.2f}{ci:>16}")
+    print(f"plot: {png}")
+
+
+if __name__ == "__main__":
+    main()
