@@ -214,3 +214,21 @@ def test_hg_dagger_labels_only_under_expert_control(tiny_run):
         np.testing.assert_array_equal(f[schema.EXECUTED_ACTION], f[schema.EXPERT_ACTION] if expert_in_control else f[schema.POLICY_ACTION])
         np.testing.assert_array_equal(f[schema.ACTION], f[schema.EXECUTED_ACTION])
         assert np.isfinite(f[schema.GATE_SCORE][0])
+
+
+def test_live_view_during_collection(tiny_run, tmp_path):
+    """`--viz=true`: the live view shows the frames as they are recorded (saved to .rrd when headless)."""
+    from test_viz import _read
+
+    from lerobot_dagger.loop import collect_round
+    from lerobot_dagger.rerun_view import LiveView
+
+    ckpt = json.loads((tiny_run / "progress.json").read_text())["checkpoints"]["1"]
+    root = tmp_path / "ds"
+    features = schema.observation_features(7) | schema.dagger_features()
+    with LiveView("lerobot_dagger_test", save_path=tmp_path / "live.rrd", spawn=True) as live:
+        counts = collect_round(root, scene=SceneSpec(episode_length=12), strategy=HGDAggerConfig(threshold=0.05, release_threshold=0.02),
+                               round_index=1, seeds=[1, 2], checkpoint=ckpt, features=features, live=live)
+    logged = _read(tmp_path / "live.rrd")
+    assert len(logged["control/intervention"]["scalars"]) == counts["frames"] == 24
+    assert {k for k in logged if k.startswith("gate/threshold/")} == {"gate/threshold/threshold", "gate/threshold/release_threshold"}
