@@ -158,6 +158,25 @@ def test_noise_is_seeded(task):
     env.close()
 
 
+def test_reset_reseeds_noise_per_episode(task):
+    env = make_env(task)
+    u = env.unwrapped
+    env.reset(seed=0)
+    state = u.get_state()
+    expert = make_expert(task, noise_std=0.05, delay_steps=1, seed=1)
+    expert.act(state), expert.act(state)
+    expert.reset(seed=5)  # buffer cleared, generator restarted
+    first = [expert.act(state) for _ in range(3)]
+    fresh = make_expert(task, noise_std=0.05, delay_steps=1, seed=5)
+    np.testing.assert_array_equal(first, [fresh.act(state) for _ in range(3)])
+    expert.reset(seed=5)
+    np.testing.assert_array_equal(first, [expert.act(state) for _ in range(3)])
+    assert expert.seed == 5
+    expert.reset()  # no seed: the generator carries on, so the noise differs from the episode start
+    assert not np.array_equal(expert.act(state), first[0])
+    env.close()
+
+
 def test_delay_and_skill(task):
     env = make_env(task)
     u = env.unwrapped

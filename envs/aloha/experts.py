@@ -7,7 +7,7 @@ reached by its own mistakes. Each call:
    situation: object poses, tool-point poses, finger openings and velocities, finger/object contacts;
 2. infers each arm's phase (`ArmPhase`) from that situation alone (no time index, no memory);
 3. computes tool-point targets from the *current* object poses, limits them to a few centimetres from where
-   the tools are now, and turns them into joint targets with mink differential IK (`ik.BimanualIK`);
+   the tools are now, and turns them into joint targets with damped least-squares differential IK (`ik.BimanualIK`);
 4. adds gravity feed-forward (the position actuators have no integral action, so a joint target equal to the
    wanted pose would sag by qfrc_bias / kp).
 
@@ -17,7 +17,7 @@ label, and after a drop, a bad grasp or a detour the expert re-plans from where 
 Options that make it a stand-in for a human operator (all off by default) act in `act()` only:
 `noise_std` (Gaussian action noise, DART-style), `delay_steps` (reaction delay: `act` returns the action for the
 state `delay_steps` calls ago; this one deliberately breaks the Markov property, call `reset()` between
-episodes) and `skill` < 1 (slower moves and a jittered, less precise target). `label()` returns the clean
+episodes; `reset(seed)` also reseeds the noise per episode) and `skill` < 1 (slower moves and a jittered, less precise target). `label()` returns the clean
 labels (a DAgger dataset should store those), except that `skill` also slows the clean labels down.
 """
 
@@ -29,12 +29,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
-import mink
 import mujoco
 import numpy as np
 
 from lerobot_dagger.envs.aloha.env import ACTION_DIM, GRIPPER_INDICES, SimState, _STATE_SPEC
-from lerobot_dagger.envs.aloha.ik import ARM_QPOS, ARMS, BimanualIK, IKSettings
+from lerobot_dagger.envs.aloha.ik import ARM_QPOS, ARMS, BimanualIK, IKSettings, so3_exp, so3_log
 from lerobot_dagger.envs.aloha.scene import load_model
 from lerobot_dagger.envs.aloha.tasks import START_ARM_POSE, get_task, normalize_gripper_position
 
@@ -51,12 +50,23 @@ SLIDE_SETTLED = 0.02
 #: sim-facts: limiting targets to ~1.5 cm/step avoided the instabilities of full jumps.
 MAX_STEP_POS = 0.015
 MAX_STEP_ROT = 0.04
-#: HOME thresholds (rad): |waist|, |forearm roll|, |wrist rotate| beyond these, or shoulder / elbow / wrist
-#: angle within 0.05 rad of a limit; and the joint-space step (rad per 50 Hz step) back to the start pose.
+#: HOME bounds (rad) of each arm's 6 joints: an arm with a joint outside them (waist turned away, a wound-up
+#: roll, shoulder / elbow / wrist angle within 0.05 rad of its limit) goes HOME. The IK itself is bounded
+#: HOME_IK_MARGIN inside them, so the task phases never drive an arm into HOME (no HOME <-> IK chatter).
 HOME_WAIST = 1.0
 HOME_FOREARM_ROLL = 1.6
 HOME_WRIST_ROTATE = 2.8
+HOME_LIMIT_MARGIN = 0.05
+HOME_IK_MARGIN = 0.1
+#: Joint-space step (rad per 50 Hz step) back to the start pose.
 HOME_STEP = 0.15
+#: A HOME move, once started, continues (Markov: read from the joint velocity) while the arm moves towards the
+#: start pose faster than HOME_MOMENTUM rad/s, with cos > HOME_ALIGN between velocity and the way home, and is
+#: still more than HOME_DONE rad (joint-space norm) from it; so a stalled IK posture is left for the start pose
+#: rather than re-entered.
+HOME_MOMENTUM = 0.8
+HOME_ALIGN = 0.9
+HOME_DONE = 0.3
 #: Tool within this distance (m) of its grasp point: close the gripper.
 GRASP_TOL = 0.012
 #: Height (m) above the object of the pre-grasp hover pose.
@@ -92,6 +102,9 @@ def _rz(a: float) -> np.ndarray:
 NEUTRAL_ROT = {"left": np.eye(3), "right": _rz(np.pi)}
 
 
+_FLIP_X = np.diag([1.0, -1.0, -1.0])
+
+
 def _wrap(a: float, period: float) -> float:
     """Wrap angle `a` into [-period/2, period/2)."""
     return (a + period / 2) % period - period / 2
@@ -112,11 +125,10 @@ def _limit_pose(
     dist = float(np.linalg.norm(delta))
     if dist > max_pos:
         pos = cur_pos + delta * (max_pos / dist)
-    cur = mink.SO3.from_matrix(cur_rot)
-    err = (cur.inverse() @ mink.SO3.from_matrix(rot)).log()
+    err = so3_log(cur_rot.T @ rot)
     ang = float(np.linalg.norm(err))
     if ang > max_rot:
-        rot = (cur @ mink.SO3.exp(err * (max_rot / ang))).as_matrix()
+        rot = cur_rot @ so3_exp(err * (max_rot / ang))
     return pos, rot
 
 
@@ -204,7 +216,9 @@ class Expert:
         self.task = get_task(self.task_name)
         self.model = load_model(self.task_name)
         self.data = mujoco.MjData(self.model)
-        self.ik = BimanualIK(self.model, self.IK_SETTINGS)
+        self._home_bounds = self._home_joint_bounds()
+        ik_bounds = self._home_bounds + np.array([HOME_IK_MARGIN, -HOME_IK_MARGIN])
+        self.ik = BimanualIK(self.model, self.IK_SETTINGS, joint_bounds=ik_bounds)
         self._state_size = mujoco.mj_stateSize(self.model, _STATE_SPEC)
         # The arm joints precede the objects' free joints, so their dof indices equal their qpos indices.
         self._arm_dof = {arm: np.array([self.model.jnt_dofadr[j] for j in ARM_QPOS[arm]]) for arm in ARMS}
@@ -257,9 +271,15 @@ class Expert:
         plans = self._plans(self._read(state))
         return ExpertPhase(plans["left"].phase, plans["right"].phase)
 
-    def reset(self) -> None:
-        """Forget the delay buffer (call between episodes when `delay_steps` > 0); the generator is not reseeded."""
+    def reset(self, seed: int | None = None) -> None:
+        """Start a new episode: forget the delay buffer; with `seed`, also restart the noise / jitter generator
+        as `np.random.default_rng(seed)` (and remember it as `self.seed`), so an episode's noisy actions
+        depend only on its seed and its states. Without `seed` the generator carries on where it was.
+        """
         self._queue.clear()
+        if seed is not None:
+            self.seed = seed
+            self.rng = np.random.default_rng(seed)
 
     # ------------------------------------------------------------------------------------------- internals
     def _action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -330,7 +350,8 @@ class Expert:
             pos = plan.pos
             if jitter > 0:
                 pos = pos + self.rng.normal(0.0, jitter, size=3)
-            targets[arm] = _limit_pose(cur["pos"], cur["rot"], pos, plan.rot, max_pos, max_rot)
+            rot = self._unwound(arm, cur["rot"], plan)
+            targets[arm] = _limit_pose(cur["pos"], cur["rot"], pos, rot, max_pos, max_rot)
         q = self.ik.solve(self.data.qpos, targets)
         action = np.empty(ACTION_DIM)
         for i, arm in enumerate(ARMS):
@@ -341,19 +362,57 @@ class Expert:
             action[GRIPPER_INDICES[i]] = plans[arm].gripper
         return action
 
+    def _unwound(self, arm: str, cur_rot: np.ndarray, plan: _Plan) -> np.ndarray:
+        """The plan's rotation, or that rotation rolled by π about the gripper's pointing axis (the two fingers
+        are alike) when the wrist cannot turn to the plan's own without leaving its IK bounds but can to the
+        rolled one. Only for an open gripper that holds nothing (a held object would turn with it).
+
+        Wrist rotate turns the gripper about its local x; a wound-up wrist whose shortest turn to the target
+        would cross its limit stalls there, while the rolled target is reachable.
+        """
+        rot = plan.rot
+        if plan.gripper != OPEN or plan.phase in (ArmPhase.RELEASE, ArmPhase.HOME):
+            return rot
+        rel = cur_rot.T @ rot
+        roll = float(np.arctan2(rel[2, 1], rel[1, 1]))  # turn about local x still to go (approximately)
+        q5 = float(self.data.qpos[ARM_QPOS[arm][5]])
+        bound = HOME_WRIST_ROTATE - HOME_IK_MARGIN
+        if abs(q5 + roll) <= bound:
+            return rot
+        flipped = roll - np.pi if roll > 0 else roll + np.pi
+        return rot @ _FLIP_X if abs(q5 + flipped) < abs(q5 + roll) else rot
+
+    def _home_joint_bounds(self) -> np.ndarray:
+        """(6, 2) HOME bounds of an arm's joints (see HOME_WAIST etc.)."""
+        rng = self.model.jnt_range[ARM_QPOS["left"]]
+        bounds = rng + np.array([HOME_LIMIT_MARGIN, -HOME_LIMIT_MARGIN])
+        for j, lim in ((0, HOME_WAIST), (3, HOME_FOREARM_ROLL), (5, HOME_WRIST_ROTATE)):
+            bounds[j] = (-lim, lim)
+        return bounds
+
+    def _needs_home(self, arm: str) -> bool:
+        qa = self.data.qpos[ARM_QPOS[arm]]
+        lo, hi = self._home_bounds[:, 0], self._home_bounds[:, 1]
+        if np.any((qa < lo) | (qa > hi)):
+            return True
+        way = START_ARM_POSE[ARM_QPOS[arm]] - qa
+        dist = float(np.linalg.norm(way))
+        if dist < HOME_DONE:
+            return False
+        v = self.data.qvel[self._arm_dof[arm]]
+        speed = float(v @ way) / dist
+        return speed > HOME_MOMENTUM and speed > HOME_ALIGN * float(np.linalg.norm(v))
+
     def _plans(self, r: dict) -> dict[str, _Plan]:
         """The task's plans, with HOME overriding an arm whose joints are far out of the task's postures."""
         plans = self._plan(r)
-        q = self.data.qpos
-        lo, hi = self.model.jnt_range[:, 0], self.model.jnt_range[:, 1]
         for arm in ARMS:
-            idx = ARM_QPOS[arm]
-            qa = q[idx]
-            at_limit = np.any((qa[[1, 2, 4]] < lo[idx][[1, 2, 4]] + 0.05) | (qa[[1, 2, 4]] > hi[idx][[1, 2, 4]] - 0.05))
-            if abs(qa[0]) > HOME_WAIST or abs(qa[3]) > HOME_FOREARM_ROLL or abs(qa[5]) > HOME_WRIST_ROTATE or at_limit:
-                home = START_ARM_POSE[idx]
+            if self._needs_home(arm):
+                qa = self.data.qpos[ARM_QPOS[arm]]
+                home = START_ARM_POSE[ARM_QPOS[arm]]
                 step = np.clip(home - qa, -HOME_STEP * self.skill, HOME_STEP * self.skill)
-                plans[arm] = _Plan(ArmPhase.HOME, r[arm]["pos"], r[arm]["rot"], OPEN, joints=qa + step)
+                # The gripper does what the task phase says: an arm holding its object keeps it on the way home.
+                plans[arm] = _Plan(ArmPhase.HOME, r[arm]["pos"], r[arm]["rot"], plans[arm].gripper, joints=qa + step)
         return plans
 
     # -------------------------------------------------------------------------------------- shared pieces
