@@ -24,7 +24,7 @@ from __future__ import annotations
 import concurrent.futures
 import multiprocessing
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -35,24 +35,57 @@ from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, m
 _NAN_ACTION = np.full(schema.ACTION_DIM, np.nan, dtype=np.float32)
 
 
-@dataclass(frozen=True)
-class SceneSpec:
-    """Which scene and observations (picklable, so worker processes can rebuild the env)."""
+@dataclass
+class SceneConfig:
+    """Which scene and observations. Base of the command configs (`--task=insertion --obs_type=state ...`) and,
+    being plain data, what worker processes receive to rebuild the env."""
 
     task: str = "transfer_cube"
+    # "state" | "pixels_agent_pos" (images of `cameras`)
     obs_type: str = "state"
-    cameras: tuple[str, ...] = ("top",)
+    cameras: list[str] = field(default_factory=lambda: ["top"])
     observation_height: int = 480
     observation_width: int = 640
+    # control steps per episode (50 Hz)
     episode_length: int = 400
+
+    @property
+    def scene(self) -> SceneConfig:
+        """Just the scene fields (a small picklable copy for worker processes)."""
+        return SceneConfig(**{f.name: getattr(self, f.name) for f in fields(SceneConfig)})
+
+    def validate_scene(self) -> None:
+        from lerobot_dagger.envs import GYM_IDS
+        from lerobot_dagger.envs.aloha.scene import CAMERAS
+        from lerobot_dagger.errors import ConfigError
+
+        if self.task not in GYM_IDS:
+            raise ConfigError(f"Unknown task {self.task!r}; expected one of {sorted(GYM_IDS)}")
+        if self.obs_type not in ("state", "pixels_agent_pos"):
+            raise ConfigError(f"obs_type must be 'state' or 'pixels_agent_pos', got {self.obs_type!r}")
+        unknown = [c for c in self.cameras if c not in CAMERAS]
+        if unknown:
+            raise ConfigError(f"Unknown camera(s) {unknown}; expected a subset of {list(CAMERAS)}")
+        if self.episode_length < 1:
+            raise ConfigError(f"episode_length must be >= 1, got {self.episode_length}")
 
     def make_env(self):
         from lerobot_dagger.envs import make_env
 
         options = {}
         if self.obs_type != "state":
-            options = dict(cameras=self.cameras, observation_height=self.observation_height, observation_width=self.observation_width)
+            options = dict(cameras=tuple(self.cameras), observation_height=self.observation_height,
+                           observation_width=self.observation_width)
         return make_env(self.task, obs_type=self.obs_type, max_episode_steps=self.episode_length, **options)
+
+    def features(self, use_videos: bool = True) -> dict[str, dict]:
+        """Recorder features: the observations of this scene plus the DAgger columns."""
+        from lerobot_dagger.envs.aloha.tasks import get_task
+
+        if self.obs_type == "state":
+            return schema.observation_features(get_task(self.task).env_state_dim) | schema.dagger_features()
+        cams = {c: (self.observation_height, self.observation_width) for c in self.cameras}
+        return schema.observation_features(None, cams, use_videos=use_videos) | schema.dagger_features()
 
 
 @dataclass(frozen=True)
@@ -207,7 +240,7 @@ def run_episode(
 class RolloutSpec:
     """Everything a (worker) process needs to roll out episodes of one round."""
 
-    scene: SceneSpec
+    scene: SceneConfig
     strategy: StrategyConfig | None
     round_index: int = 0
     expert: ExpertSpec = ExpertSpec()

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 from tqdm import tqdm
 
-from lerobot_dagger.collect import RolloutSpec, SceneSpec, iter_episodes
+from lerobot_dagger.collect import RolloutSpec, SceneConfig, iter_episodes
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -42,7 +42,7 @@ class EvalResult:
         }
 
 
-def evaluate(checkpoint: str, scene: SceneSpec, seeds: Sequence[int], *, num_envs: int = 1, device: str = "cpu",
+def evaluate(checkpoint: str, scene: SceneConfig, seeds: Sequence[int], *, num_envs: int = 1, device: str = "cpu",
              progress: bool = True) -> EvalResult:
     """Roll out the policy alone (no expert) from each seed; success = the task's final reward stage reached."""
     spec = RolloutSpec(scene=scene, strategy=None, checkpoint=str(checkpoint), device=device)

@@ -33,7 +33,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from tqdm import tqdm
 
 from lerobot_dagger import schema
-from lerobot_dagger.collect import ExpertSpec, RolloutSpec, SceneSpec, iter_episodes
+from lerobot_dagger.collect import ExpertSpec, RolloutSpec, SceneConfig, iter_episodes
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.evaluate import evaluate
 from lerobot_dagger.strategies import BCConfig, DAggerConfig, StrategyConfig
@@ -79,17 +79,13 @@ class TrainSettings:
 
 
 @dataclass
-class RunConfig:
-    """`lerobot-dagger run`: the whole loop. Every field can be set in YAML (`--config_path`) or on the CLI."""
+class RunConfig(SceneConfig):
+    """`lerobot-dagger run`: the whole loop. Every field can be set in YAML (`--config_path`) or on the CLI.
+
+    The scene fields (task, obs_type, cameras, observation_height/width, episode_length) come from `SceneConfig`.
+    """
 
     output_dir: Path | None = None
-    task: str = "transfer_cube"
-    # "state" | "pixels_agent_pos" (images of `cameras`)
-    obs_type: str = "state"
-    cameras: list[str] = field(default_factory=lambda: ["top"])
-    observation_height: int = 480
-    observation_width: int = 640
-    episode_length: int = 400
     policy: PreTrainedConfig | None = field(default_factory=_default_policy)
     strategy: StrategyConfig = field(default_factory=DAggerConfig)
     expert: ExpertSpec = field(default_factory=ExpertSpec)
@@ -109,17 +105,12 @@ class RunConfig:
     viz: bool = False
 
     def validate(self) -> None:
-        from lerobot_dagger.envs import GYM_IDS
-
         if self.output_dir is None:
             raise ConfigError("output_dir is required (--output_dir=PATH)")
-        if self.task not in GYM_IDS:
-            raise ConfigError(f"Unknown task {self.task!r}; expected one of {sorted(GYM_IDS)}")
-        if self.obs_type not in ("state", "pixels_agent_pos"):
-            raise ConfigError(f"obs_type must be 'state' or 'pixels_agent_pos', got {self.obs_type!r}")
+        self.validate_scene()
         if self.policy is None:
             raise ConfigError("a policy is required (--policy.type=act or diffusion)")
-        for name in ("initial_demos", "episodes_per_round", "eval_episodes", "episode_length", "num_envs"):
+        for name in ("initial_demos", "episodes_per_round", "eval_episodes", "num_envs"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.rounds < 0:
@@ -130,16 +121,8 @@ class RunConfig:
             raise ConfigError(f"train.steps and train.batch_size must be >= 1, got {self.train.steps}, {self.train.batch_size}")
         self.strategy.validate()
 
-    @property
-    def scene(self) -> SceneSpec:
-        return SceneSpec(self.task, self.obs_type, tuple(self.cameras), self.observation_height, self.observation_width, self.episode_length)
-
-    def features(self) -> dict[str, dict]:
-        from lerobot_dagger.envs.aloha.tasks import get_task
-
-        cams = {c: (self.observation_height, self.observation_width) for c in self.cameras} if self.obs_type != "state" else None
-        env_dim = get_task(self.task).env_state_dim if self.obs_type == "state" else None
-        return schema.observation_features(env_dim, cams, use_videos=self.use_videos) | schema.dagger_features()
+    def features(self, use_videos: bool | None = None) -> dict[str, dict]:
+        return super().features(self.use_videos if use_videos is None else use_videos)
 
 
 def save_config(cfg: RunConfig, path: Path) -> None:
@@ -157,7 +140,7 @@ def load_config(path: Path, args: list[str] | None = None) -> RunConfig:
 def collect_round(
     dataset_root: Path,
     *,
-    scene: SceneSpec,
+    scene: SceneConfig,
     strategy: StrategyConfig,
     round_index: int,
     seeds: list[int],

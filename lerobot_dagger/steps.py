@@ -14,8 +14,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from lerobot_dagger import schema
-from lerobot_dagger.collect import ExpertSpec, SceneSpec
+from lerobot_dagger.collect import ExpertSpec, SceneConfig
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.strategies import BCConfig, HGDAggerConfig, StrategyConfig
 
@@ -25,28 +24,7 @@ DEFAULT_COLLECT_SEED = 0
 
 
 @dataclass
-class SceneArgs:
-    task: str = "transfer_cube"
-    obs_type: str = "state"
-    cameras: list[str] = field(default_factory=lambda: ["top"])
-    observation_height: int = 480
-    observation_width: int = 640
-    episode_length: int = 400
-
-    def spec(self) -> SceneSpec:
-        return SceneSpec(self.task, self.obs_type, tuple(self.cameras), self.observation_height, self.observation_width, self.episode_length)
-
-    def features(self, use_videos: bool) -> dict:
-        from lerobot_dagger.envs.aloha.tasks import get_task
-
-        if self.obs_type == "state":
-            return schema.observation_features(get_task(self.task).env_state_dim) | schema.dagger_features()
-        cams = {c: (self.observation_height, self.observation_width) for c in self.cameras}
-        return schema.observation_features(None, cams, use_videos=use_videos) | schema.dagger_features()
-
-
-@dataclass
-class RecordDemosConfig(SceneArgs):
+class RecordDemosConfig(SceneConfig):
     """Record expert demonstrations (round 0) into a new or existing LeRobot dataset."""
 
     root: Path | None = None
@@ -59,7 +37,7 @@ class RecordDemosConfig(SceneArgs):
 
 
 @dataclass
-class CollectConfig(SceneArgs):
+class CollectConfig(SceneConfig):
     """One round of corrections with a given policy checkpoint and strategy, appended as a new round."""
 
     root: Path | None = None
@@ -75,7 +53,7 @@ class CollectConfig(SceneArgs):
 
 
 @dataclass
-class EvalConfig(SceneArgs):
+class EvalConfig(SceneConfig):
     """Success rate of a checkpoint with a Wilson 95% interval on held-out seeds."""
 
     checkpoint: str | None = None
@@ -90,11 +68,12 @@ class EvalConfig(SceneArgs):
 def record_demos(cfg: RecordDemosConfig) -> dict:
     from lerobot_dagger.loop import collect_round, collection_seed
 
+    cfg.validate_scene()
     if cfg.root is None:
         raise ConfigError("--root is required: the dataset folder to create or append to")
     seeds = [collection_seed(cfg.seed, cfg.round, i) for i in range(cfg.episodes)]
     return collect_round(
-        Path(cfg.root), scene=cfg.spec(), strategy=BCConfig(), round_index=cfg.round, seeds=seeds, checkpoint=None,
+        Path(cfg.root), scene=cfg.scene, strategy=BCConfig(), round_index=cfg.round, seeds=seeds, checkpoint=None,
         expert=cfg.expert, features=cfg.features(cfg.use_videos), use_videos=cfg.use_videos, num_envs=cfg.num_envs,
         repo_id=f"local/{Path(cfg.root).name}",
     )
@@ -104,6 +83,7 @@ def collect(cfg: CollectConfig) -> dict:
     from lerobot_dagger.loop import collect_round, collection_seed
     from lerobot_dagger.rounds import read_episode_table
 
+    cfg.validate_scene()
     if cfg.root is None or not (Path(cfg.root) / "meta/info.json").exists():
         raise ConfigError(f"--root must be an existing LeRobot dataset (record demos first), got {cfg.root}")
     if cfg.strategy.needs_policy and cfg.checkpoint is None:
@@ -112,7 +92,7 @@ def collect(cfg: CollectConfig) -> dict:
     round_index = cfg.round if cfg.round is not None else int(table["dagger_round"].max()) + 1 if len(table) else 0
     seeds = [collection_seed(cfg.seed, round_index, i) for i in range(cfg.episodes)]
     return collect_round(
-        Path(cfg.root), scene=cfg.spec(), strategy=cfg.strategy, round_index=round_index, seeds=seeds,
+        Path(cfg.root), scene=cfg.scene, strategy=cfg.strategy, round_index=round_index, seeds=seeds,
         checkpoint=cfg.checkpoint, expert=cfg.expert, features=cfg.features(cfg.use_videos), use_videos=cfg.use_videos,
         num_envs=cfg.num_envs,
     ) | {"round": round_index}
@@ -122,9 +102,10 @@ def evaluate_checkpoint(cfg: EvalConfig) -> dict:
     from lerobot_dagger.evaluate import evaluate
     from lerobot_dagger.loop import eval_seeds
 
+    cfg.validate_scene()
     if cfg.checkpoint is None:
         raise ConfigError("--checkpoint=<pretrained_model folder> is required")
-    result = evaluate(cfg.checkpoint, cfg.spec(), eval_seeds(cfg.seed, cfg.episodes), num_envs=cfg.num_envs, device=cfg.device)
+    result = evaluate(cfg.checkpoint, cfg.scene, eval_seeds(cfg.seed, cfg.episodes), num_envs=cfg.num_envs, device=cfg.device)
     out = {"checkpoint": str(cfg.checkpoint), "task": cfg.task, **result.as_dict()}
     if cfg.output is not None:
         Path(cfg.output).write_text(json.dumps(out, indent=2))

@@ -16,7 +16,7 @@ import pytest
 from lerobot.policies.act.configuration_act import ACTConfig
 
 from lerobot_dagger import schema
-from lerobot_dagger.collect import ExpertSpec, RolloutSpec, SceneSpec, iter_episodes, run_episode
+from lerobot_dagger.collect import ExpertSpec, RolloutSpec, SceneConfig, iter_episodes, run_episode
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.loop import RunConfig, TrainSettings, collection_seed, eval_seeds, load_config, run, save_config
 from lerobot_dagger.rounds import read_episode_table, round_table
@@ -101,7 +101,7 @@ def test_handover_resets_the_learner_queue(tiny_run):
     resets = []
     original = runner.reset
     runner.reset = lambda: (resets.append(True), original())[1]
-    scene = SceneSpec(episode_length=30)
+    scene = SceneConfig(episode_length=30)
     env = scene.make_env()
 
     class Alternating(Strategy):  # hands control back and forth every 4 steps
@@ -125,7 +125,7 @@ def test_handover_resets_the_learner_queue(tiny_run):
 def test_parallel_collection_gives_identical_episodes(tiny_run):
     ckpt = json.loads((tiny_run / "progress.json").read_text())["checkpoints"]["0"]
     features = schema.observation_features(7) | schema.dagger_features()
-    spec = RolloutSpec(scene=SceneSpec(episode_length=15), strategy=DAggerConfig(beta=0.5), round_index=1,
+    spec = RolloutSpec(scene=SceneConfig(episode_length=15), strategy=DAggerConfig(beta=0.5), round_index=1,
                        checkpoint=ckpt, features=features)
     seeds = [11, 12, 13]
     serial = list(iter_episodes(spec, seeds, num_envs=1))
@@ -204,7 +204,7 @@ def test_hg_dagger_labels_only_under_expert_control(tiny_run):
     ckpt = json.loads((tiny_run / "progress.json").read_text())["checkpoints"]["1"]
     strategy = make_strategy(HGDAggerConfig(threshold=0.02, window=2, release_threshold=0.02, release_window=1,
                                             min_takeover_steps=3), 1)
-    result = run_episode(SceneSpec(episode_length=40).make_env(), 5, strategy=strategy,
+    result = run_episode(SceneConfig(episode_length=40).make_env(), 5, strategy=strategy,
                          expert=ExpertSpec().make("transfer_cube"), policy=PolicyRunner(ckpt),
                          features=schema.observation_features(7) | schema.dagger_features())
     flags = np.array([f[schema.INTERVENTION][0] for f in result.frames])
@@ -227,7 +227,7 @@ def test_live_view_during_collection(tiny_run, tmp_path):
     root = tmp_path / "ds"
     features = schema.observation_features(7) | schema.dagger_features()
     with LiveView("lerobot_dagger_test", save_path=tmp_path / "live.rrd", spawn=True) as live:
-        counts = collect_round(root, scene=SceneSpec(episode_length=12), strategy=HGDAggerConfig(threshold=0.05, release_threshold=0.02),
+        counts = collect_round(root, scene=SceneConfig(episode_length=12), strategy=HGDAggerConfig(threshold=0.05, release_threshold=0.02),
                                round_index=1, seeds=[1, 2], checkpoint=ckpt, features=features, live=live)
     logged = _read(tmp_path / "live.rrd")
     assert len(logged["control/intervention"]["scalars"]) == counts["frames"] == 24
