@@ -203,8 +203,7 @@ def run_episode(
     obs, info = env.reset(seed=seed)
     if strategy is not None:
         strategy.reset(rng)
-        expert.rng = np.random.default_rng(rng.integers(2**63))  # the operator's noise: from this episode's seed
-        expert.reset()
+        expert.reset(seed=int(rng.integers(2**63)))  # the operator's noise depends only on this episode's seed
     if policy is not None:
         policy.reset()
     uses_policy = policy is not None and (strategy is None or strategy.config.needs_policy)
