@@ -232,3 +232,19 @@ def test_live_view_during_collection(tiny_run, tmp_path):
     logged = _read(tmp_path / "live.rrd")
     assert len(logged["control/intervention"]["scalars"]) == counts["frames"] == 24
     assert {k for k in logged if k.startswith("gate/threshold/")} == {"gate/threshold/threshold", "gate/threshold/release_threshold"}
+
+
+def test_same_seed_same_episode_with_a_noisy_operator():
+    from lerobot_dagger.strategies import BCConfig, make_strategy
+
+    features = schema.observation_features(7) | schema.dagger_features()
+    scene = SceneConfig(episode_length=25)
+    expert = ExpertSpec(noise_std=0.05).make("transfer_cube")
+
+    def episode(seed):
+        return run_episode(scene.make_env(), seed, strategy=make_strategy(BCConfig(), 0), expert=expert, features=features)
+
+    a, b, c = episode(4), episode(4), episode(5)
+    for fa, fb in zip(a.frames, b.frames, strict=True):
+        np.testing.assert_array_equal(fa[schema.EXECUTED_ACTION], fb[schema.EXECUTED_ACTION])
+    assert not np.allclose(a.frames[3][schema.EXECUTED_ACTION], c.frames[3][schema.EXECUTED_ACTION])
