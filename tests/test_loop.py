@@ -248,3 +248,15 @@ def test_same_seed_same_episode_with_a_noisy_operator():
     for fa, fb in zip(a.frames, b.frames, strict=True):
         np.testing.assert_array_equal(fa[schema.EXECUTED_ACTION], fb[schema.EXECUTED_ACTION])
     assert not np.allclose(a.frames[3][schema.EXECUTED_ACTION], c.frames[3][schema.EXECUTED_ACTION])
+
+
+def test_camera_observations_end_to_end(tmp_path):
+    """Pixels: video recording, ACT with an image backbone through LeRobot's trainer, evaluation from frames."""
+    out = run(tiny_config(tmp_path / "pix", obs_type="pixels_agent_pos", cameras=["top"], observation_height=48,
+                          observation_width=64, episode_length=10, rounds=0, eval_episodes=1))
+    info = json.loads((out / "dataset/meta/info.json").read_text())
+    assert info["features"]["observation.images.top"]["dtype"] == "video"
+    assert "observation.environment_state" not in info["features"]
+    assert list((out / "dataset/videos/observation.images.top").rglob("*.mp4"))
+    config = json.loads((Path(json.loads((out / "metrics.jsonl").read_text())["checkpoint"]) / "config.json").read_text())
+    assert "observation.images.top" in config["input_features"]
