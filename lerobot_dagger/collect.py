@@ -22,6 +22,7 @@ the data are identical for any N.
 from __future__ import annotations
 
 import concurrent.futures
+import logging
 import multiprocessing
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, fields
@@ -30,7 +31,10 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_dagger import schema
+from lerobot_dagger.errors import SimulationUnstableError
 from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, make_strategy
+
+logger = logging.getLogger(__name__)
 
 _NAN_ACTION = np.full(schema.ACTION_DIM, np.nan, dtype=np.float32)
 
@@ -161,6 +165,8 @@ class EpisodeResult:
     length: int
     frames: list[dict] = field(default_factory=list, repr=False)
     max_reward_stage: int = 0
+    #: The simulation diverged (e.g. a learner commanded violent jumps): the episode ended at that step, a failure.
+    unstable: bool = False
 
 
 def _frame(obs: dict, features: dict, decision: Decision, label, executed, proposal) -> dict:
@@ -226,7 +232,13 @@ def run_episode(
             frames.append(frame)
             if on_frame is not None:
                 on_frame(frame, t)
-        obs, _, terminated, truncated, info = env.step(executed)
+        try:
+            obs, _, terminated, truncated, info = env.step(executed)
+        except SimulationUnstableError as err:
+            # Keep the frames up to and including the step that broke the physics (its observation and label are
+            # valid); the episode is a failure, not a crash of the round.
+            logger.warning("episode seed %d ended early: %s", seed, err)
+            return EpisodeResult(seed=seed, success=False, length=t + 1, frames=frames, max_reward_stage=stage, unstable=True)
         t += 1
         stage = max(stage, int(info["reward_stage"]))
         success = success or bool(info["is_success"])

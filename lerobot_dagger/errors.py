@@ -35,3 +35,7 @@ class MetricsError(DaggerError, ValueError):
 
 class DatasetNotFoundError(DaggerError, FileNotFoundError):
     """A dataset root does not exist or holds no finalized LeRobot dataset (meta/info.json, data/*.parquet)."""
+
+
+class SimulationUnstableError(DaggerError, RuntimeError):
+    """MuJoCo's integration diverged (bad accelerations): the simulation state after this step is meaningless."""

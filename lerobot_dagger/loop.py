@@ -199,11 +199,15 @@ def collect_round(
                     on_frame(frame, step)
             if live is not None:
                 live.end_episode(result.success)
+            if not result.frames:  # diverged on its first step: nothing to keep
+                logger.warning("seed %d: no frames recorded (simulation unstable at step 0)", result.seed)
+                continue
             for frame in result.frames:
                 recorder.add_frame(frame)
             recorder.save_episode(EpisodeMeta(
                 round=round_index, strategy=strategy.type, strategy_params=params, checkpoint_path=checkpoint,
                 checkpoint_hash=ckpt_hash, seed=result.seed, success=result.success,
+                extra={"unstable": True} if result.unstable else {},
             ))
     table = read_episode_table(dataset_root)
     rows = table[table["dagger_round"] == round_index]

@@ -260,3 +260,24 @@ def test_camera_observations_end_to_end(tmp_path):
     assert list((out / "dataset/videos/observation.images.top").rglob("*.mp4"))
     config = json.loads((Path(json.loads((out / "metrics.jsonl").read_text())["checkpoint"]) / "config.json").read_text())
     assert "observation.images.top" in config["input_features"]
+
+
+def test_unstable_simulation_ends_the_episode_not_the_run():
+    """A learner that commands violent jumps diverges MuJoCo: the episode ends early as a failure, frames kept."""
+    from lerobot_dagger.strategies import BCConfig, make_strategy
+
+    class Violent:  # a "policy" slamming joint targets across their whole range every step
+        def __init__(self, env):
+            self.rng, self.space = np.random.default_rng(0), env.unwrapped.action_space
+
+        def reset(self):
+            pass
+
+        def act(self, obs):
+            return self.rng.uniform(self.space.low, self.space.high).astype(np.float32)
+
+    env = SceneConfig(task="insertion", episode_length=200).make_env()
+    result = run_episode(env, 0, strategy=None, policy=Violent(env), features=schema.observation_features(14) | schema.dagger_features())
+    assert result.unstable and not result.success
+    assert 0 < result.length < 200 and len(result.frames) == result.length
+    assert make_strategy(BCConfig(), 0)  # the module stays usable afterwards

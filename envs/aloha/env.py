@@ -22,6 +22,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from lerobot_dagger.errors import SimulationUnstableError
 from lerobot_dagger.envs.aloha.scene import CAMERAS, RenderSettings, SceneRenderer, load_model
 from lerobot_dagger.envs.aloha.tasks import (
     MAX_REWARD_STAGE,
@@ -289,7 +290,7 @@ class AlohaEnv(gym.Env):
     def _check_physics(self) -> None:
         # MuJoCo resets the data and sets a warning on NaN/instability instead of raising: never let that pass.
         if self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0:
-            raise RuntimeError(
+            raise SimulationUnstableError(
                 f"MuJoCo simulation became unstable (bad qacc) at step {self._step_count} of {self.task.name!r}"
             )
 
