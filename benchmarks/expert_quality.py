@@ -6,12 +6,14 @@ What it measures, per task (real physics, no rendering, one process):
    400 steps.
 2. Recovery: from off-distribution states. For seed s (from reset(seed=s)), a perturbing policy runs for
    k ~ U{50..150} steps (k from `np.random.default_rng(s)`): even seeds "noisy expert" (expert actions plus
-   N(0, 0.25 rad) noise on every dimension, the gripper noise in normalized units), odd seeds "random joint
-   targets" (a new uniform target within 30% of the action range around the start pose every 25 steps, random
-   gripper). Then the clean expert takes over for a full 400-step budget. A handed-over state counts as
-   unrecoverable when an object is outside the reachable workspace (x ∉ [-0.3, 0.3], y ∉ [0.25, 0.75] or
-   below the table) or the perturbation made the physics unstable; it counts as "already solved" when the
-   task was already successful at hand-over. Recovery success is over the recoverable, unsolved states.
+   N(0, 0.25 rad) noise on every dimension, the gripper noise in normalized units), odd seeds "random smooth
+   joint targets" (a plausible bad policy, not joint-limit slamming: every 25 steps a new waypoint uniform
+   within 30% of the action range around the start pose, approached along a smooth cosine ramp from the
+   previous one; gripper waypoints uniform in [0, 1]). Then the clean expert takes over for a full 400-step
+   budget. A handed-over state counts as unrecoverable, decided from that state alone, when an object is off
+   the table or out of both arms' reach (centre outside x ∈ [-0.3, 0.3], y ∈ [0.25, 0.75], or below the
+   table top) or the perturbation made the physics unstable; it counts as "already solved" when the task
+   was already successful at hand-over. Recovery success is over the recoverable, unsolved states.
 3. Label cost: wall time of every `expert.act(state)` call of part 1 (p50 / p95, ms).
 4. Action space: every expert action of parts 1 and 2 is checked against `env.unwrapped.action_space`.
 
@@ -81,17 +83,19 @@ def perturb(env, expert, seed: int) -> tuple[str, int]:
     steps = int(rng.integers(PERTURB_STEPS[0], PERTURB_STEPS[1] + 1))
     low, high = u.action_space.low.astype(np.float64), u.action_space.high.astype(np.float64)
     center, half = start_action(), RANDOM_TARGET_FRACTION * (high - low) / 2
-    target = center
+    previous = target = center
     info = {"is_success": False}
     try:
         for t in range(steps):
             if seed % 2 == 0:
                 action = expert.act(u.get_state()) + rng.normal(0.0, NOISE_STD, size=14)
             else:
-                if t % RANDOM_TARGET_PERIOD == 0:
-                    target = center + rng.uniform(-half, half)
+                phase = t % RANDOM_TARGET_PERIOD
+                if phase == 0:
+                    previous, target = target, center + rng.uniform(-half, half)
                     target[[6, 13]] = rng.uniform(0.0, 1.0, size=2)
-                action = target
+                ramp = 0.5 - 0.5 * np.cos(np.pi * (phase + 1) / RANDOM_TARGET_PERIOD)
+                action = previous + ramp * (target - previous)
             _, _, _, _, info = env.step(np.clip(action, low, high))
     except RuntimeError:  # unstable physics (the env raises on bad qacc)
         return "unrecoverable", steps

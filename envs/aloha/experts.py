@@ -400,17 +400,24 @@ class Expert:
         if dist < HOME_DONE:
             return False
         v = self.data.qvel[self._arm_dof[arm]]
+        vnorm = float(np.linalg.norm(v))
         speed = float(v @ way) / dist
-        return speed > HOME_MOMENTUM and speed > HOME_ALIGN * float(np.linalg.norm(v))
+        return speed > HOME_MOMENTUM and speed > HOME_ALIGN * vnorm
 
     def _plans(self, r: dict) -> dict[str, _Plan]:
         """The task's plans, with HOME overriding an arm whose joints are far out of the task's postures."""
         plans = self._plan(r)
         for arm in ARMS:
+            plan, tool = plans[arm], r[arm]
+            if tool["on_table"] and plan.phase in (ArmPhase.IDLE, ArmPhase.APPROACH, ArmPhase.RETREAT):
+                # Fingers on the table on the way somewhere else (e.g. left there by a bad policy): the IK's
+                # first-order step can press them on; lift straight up first.
+                plans[arm] = _Plan(plan.phase, tool["pos"] + np.array([0.0, 0.0, 0.03]), tool["rot"], plan.gripper)
             if self._needs_home(arm):
                 qa = self.data.qpos[ARM_QPOS[arm]]
-                home = START_ARM_POSE[ARM_QPOS[arm]]
-                step = np.clip(home - qa, -HOME_STEP * self.skill, HOME_STEP * self.skill)
+                way = START_ARM_POSE[ARM_QPOS[arm]] - qa
+                # Straight towards the start pose in joint space (so the velocity it causes points home).
+                step = way * min(1.0, HOME_STEP * self.skill / max(float(np.abs(way).max()), 1e-9))
                 # The gripper does what the task phase says: an arm holding its object keeps it on the way home.
                 plans[arm] = _Plan(ArmPhase.HOME, r[arm]["pos"], r[arm]["rot"], plans[arm].gripper, joints=qa + step)
         return plans
@@ -483,6 +490,9 @@ class TransferCubeExpert(Expert):
     MEET_TOL = 0.04
     #: Left tool stand-off from the cube along -x (m) before moving in.
     STANDOFF = 0.10
+    #: Left tool lateral error (m) within which it moves in on the cube, and most lateral target lead (m).
+    LATERAL_TOL = 0.015
+    LEAD = 0.01
     #: Right tool grasp point relative to the cube centre (m): slightly high so fingertips clear the table.
     GRASP_DZ = 0.005
     PICK_ROT = NEUTRAL_ROT["right"] @ _ry(PICK_PITCH)
@@ -541,14 +551,21 @@ class TransferCubeExpert(Expert):
         return {"left": left_wait, "right": r_plan}
 
     def _left_take(self, left: dict, box: np.ndarray) -> _Plan:
-        """Left arm takes the cube presented at the meeting point: stand-off, move in along +x, close."""
+        """Left arm takes the cube presented at the meeting point: stand-off, move in along +x, close.
+
+        The joints' friction (frictionloss up to 60 N m against position gains of 800-1600 N m/rad) can leave
+        the tool a centimetre off a target it is already close to; so the lateral (y, z) part of the target
+        leads the cube by the remaining lateral error (up to LEAD cm), and moving in is allowed from LATERAL_TOL.
+        """
         offset = left["pos"] - box
         lateral = float(np.linalg.norm(offset[1:]))
+        lead = np.zeros(3)
+        lead[1:] = -offset[1:] * min(1.0, self.LEAD / max(lateral, 1e-9))
         if left["grasp"] or (np.linalg.norm(offset) < GRASP_TOL and left["slide"] > grip_slide(0.04) - 0.004):
             return _Plan(ArmPhase.CLOSE, box, self.LEFT_ROT, CLOSED)
-        if lateral < 0.01 and -self.STANDOFF - 0.02 < offset[0] < 0.01 and left["slide"] > SLIDE_OPEN:
-            return _Plan(ArmPhase.ENGAGE, box, self.LEFT_ROT, OPEN)
-        return _Plan(ArmPhase.APPROACH, box - np.array([self.STANDOFF, 0, 0]), self.LEFT_ROT, OPEN)
+        if lateral < self.LATERAL_TOL and -self.STANDOFF - 0.02 < offset[0] < 0.01 and left["slide"] > SLIDE_OPEN:
+            return _Plan(ArmPhase.ENGAGE, box + lead, self.LEFT_ROT, OPEN)
+        return _Plan(ArmPhase.APPROACH, box - np.array([self.STANDOFF, 0, 0]) + lead, self.LEFT_ROT, OPEN)
 
 
 # ================================================================================================ insertion

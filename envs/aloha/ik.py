@@ -106,8 +106,8 @@ class BimanualIK:
         posture: (nq,) qpos that the weak posture task pulls towards (default: the model's qpos0 with the
             arms at the start pose).
         joint_bounds: optional (6, 2) [low, high] bounds (rad) of each arm's 6 joints (same for both arms),
-            intersected with the model's joint ranges: the IK never drives a joint outside them (and pushes a
-            joint that is outside back in). The experts use them to keep the IK out of the postures where
+            intersected with the model's joint ranges: the IK never drives a joint outside them (a joint
+            already outside may only move back in). The experts use them to keep the IK out of the postures where
             they hand over to their joint-space HOME phase.
     """
 
@@ -192,7 +192,10 @@ class BimanualIK:
                 hess.flat[::7] += self._posture_w + damping
                 grad = jw @ err - self._posture_w * (q[idx] - self._posture[arm])
                 lo, hi = self._bounds[arm]
-                dlo, dhi = self.LIMIT_GAIN * (lo - q[idx]), self.LIMIT_GAIN * (hi - q[idx])
+                # A joint already outside its bounds may not go further out, but is not forced back in (forcing
+                # it can jam an arm whose fingers rest on the table); inside, mink's limit rule.
+                dlo = np.minimum(self.LIMIT_GAIN * (lo - q[idx]), 0.0)
+                dhi = np.maximum(self.LIMIT_GAIN * (hi - q[idx]), 0.0)
                 q[idx] += self._box_solve(hess, grad, dlo, dhi)
         return q
 
