@@ -1,18 +1,23 @@
 """Recorder overhead on a state-only collection loop, and video encoding speed of camera streams.
 
     MUJOCO_GL=egl HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 python benchmarks/recorder_overhead.py \
-        [--episodes 6] [--steps 400] [--video-frames 100] [--codecs libsvtav1,h264]
+        [--episodes 6] [--steps 400] [--rounds 3] [--video-frames 100] [--codecs libsvtav1,h264]
 
-Part 1 runs the same loop (reset, `steps` env steps with a smooth action, frame building) without recording and
-with `DaggerRecorder` (background and synchronous saving), side by side, and reports wall time and overhead; the
-recorded time includes `close()`, i.e. until every episode is durable. Part 2 records `video-frames` frames of one
-240×320 camera per codec and reports encode throughput (frames / s of `save_episode`+`flush`, PNG staging
-included) against the 50 fps real-time bar.
+Part 1 runs the same loop (reset, `steps` env steps with a smooth action) without recording ("baseline") and with
+`DaggerRecorder` (background and synchronous saving), side by side: `rounds` rounds, each running every variant
+once in a rotating order (so load drifts of a shared machine hit all variants alike), after a warm-up of every
+variant. The recorded variants build the frame dicts (`observation_to_frame` + the DAgger columns), call
+`add_frame` per step and `save_episode` per episode, and include `close()`, i.e. until every episode is durable.
+It reports the median and minimum wall time per variant, the overhead against the baseline (medians), and where the
+recorded variants spend their extra time in the loop thread (frame building, `add_frame`, `save_episode` / `close`).
+Part 2 records `video-frames` frames of one 240x320 camera per codec and reports encode throughput (frames / s of
+`save_episode`+`flush`, PNG staging included) against the 50 fps real-time bar.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import tempfile
 import time
@@ -33,50 +38,83 @@ def dagger_cols(a: np.ndarray, t: int) -> dict:
             "gate_score": np.array([0.1], np.float32), "segment": np.array([0])}
 
 
-def run_loop(env, episodes: int, steps: int, rec: DaggerRecorder | None, features: dict) -> float:
-    t0 = time.perf_counter()
+def run_loop(env, episodes: int, steps: int, rec: DaggerRecorder | None, features: dict) -> dict:
+    """One run; returns wall time and the loop thread's time in frame building / add_frame / save_episode+close."""
+    clock = time.perf_counter
+    t_build = t_add = t_save = 0.0
+    t0 = clock()
     for ep in range(episodes):
         obs, _ = env.reset(seed=ep)
         q0 = obs["agent_pos"].astype(np.float32)
         for t in range(steps):
             a = q0 + np.float32(0.05 * np.sin(t / 20))
             if rec is not None:
-                rec.add_frame({**schema.observation_to_frame(obs, features), **dagger_cols(a, t)})
+                ta = clock()
+                frame = {**schema.observation_to_frame(obs, features), **dagger_cols(a, t)}
+                tb = clock()
+                rec.add_frame(frame)
+                tc = clock()
+                t_build += tb - ta
+                t_add += tc - tb
             obs, *_ = env.step(a)
         if rec is not None:
+            ta = clock()
             rec.save_episode(EpisodeMeta(round=1, strategy="bench", seed=ep, success=False))
+            t_save += clock() - ta
     if rec is not None:
+        ta = clock()
         rec.close()
-    return time.perf_counter() - t0
+        t_save += clock() - ta
+    return {"wall": clock() - t0, "build": t_build, "add": t_add, "save": t_save}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=6)
     ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--dir", default=None, help="where the datasets are written (default: the system temp dir)")
     ap.add_argument("--video-frames", type=int, default=100)
     ap.add_argument("--codecs", default="libsvtav1,h264")
     args = ap.parse_args()
-    tmp = Path(tempfile.mkdtemp(prefix="rec_bench_"))
+    tmp = Path(tempfile.mkdtemp(prefix="rec_bench_", dir=args.dir))
     try:
         env = make_env("transfer_cube", obs_type="state")
         feats = {**schema.observation_features(7), **schema.dagger_features()}
-        run_loop(env, 1, 50, None, feats)  # warm-up (imports, JIT-free but caches)
-        res = {}
-        for name in ("baseline", "background", "baseline", "sync"):
+        variants = ("baseline", "background", "sync")
+
+        def run(name: str, episodes: int, steps: int) -> dict:
             rec = None
             if name != "baseline":
                 rec = DaggerRecorder.create(tmp / f"{name}_{time.time_ns()}", repo_id="local/bench", fps=50,
                                             features=feats, task="cube", background=(name == "background"))
-            dt = run_loop(env, args.episodes, args.steps, rec, feats)
-            res.setdefault(name, []).append(dt)
-        base = min(res["baseline"])
-        print(f"state-only loop, {args.episodes} episodes x {args.steps} steps "
-              f"(baseline runs: {', '.join(f'{v:.2f}' for v in res['baseline'])} s)")
-        for name in ("baseline", "background", "sync"):
-            dt = min(res[name])
-            print(f"  {name:<11} {dt:7.2f} s  {dt / args.episodes * 1e3:7.0f} ms/episode  overhead {100 * (dt / base - 1):+6.1f} %")
+            return run_loop(env, episodes, steps, rec, feats)
+
+        for name in variants:  # warm-up: imports, caches, first-file costs
+            run(name, 2, 50)
+        res: dict[str, list[dict]] = {v: [] for v in variants}
+        for r in range(args.rounds):
+            for name in variants[r % 3:] + variants[:r % 3]:
+                res[name].append(run(name, args.episodes, args.steps))
+        med = {v: float(np.median([x["wall"] for x in res[v]])) for v in variants}
+        n_frames = args.episodes * args.steps
+        load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",) * 3
+        print(f"state-only loop, {args.episodes} episodes x {args.steps} steps, {args.rounds} rounds "
+              f"(rotating order), {os.cpu_count()} CPUs, load average {load[0]:.1f}, datasets in {tmp}")
+        for v in variants:
+            walls = [x["wall"] for x in res[v]]
+            line = (f"  {v:<11} median {med[v]:6.2f} s  min {min(walls):6.2f} s  {med[v] / args.episodes * 1e3:6.0f} "
+                    f"ms/episode  overhead {100 * (med[v] / med['baseline'] - 1):+6.1f} %")
+            if v != "baseline":
+                m = {k: float(np.median([x[k] for x in res[v]])) for k in ("build", "add", "save")}
+                line += (f"  | loop thread: frames {m['build'] / n_frames * 1e6:.0f} us, add_frame "
+                         f"{m['add'] / n_frames * 1e6:.0f} us per step, save_episode+close {m['save'] / args.episodes * 1e3:.1f}"
+                         f" ms per episode")
+            print(line)
+        print("  runs (s): " + "; ".join(f"{v}: " + ", ".join(f"{x['wall']:.2f}" for x in res[v]) for v in variants))
         env.close()
+        if args.video_frames <= 0:
+            return
 
         cam_env = make_env("transfer_cube", obs_type="pixels_agent_pos", cameras=["top"],
                            observation_height=240, observation_width=320)

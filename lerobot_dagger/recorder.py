@@ -30,6 +30,12 @@ Contracts
 * Every resume in LeRobot 0.6.1 starts new files anyway; writing one file set per episode is the same layout
   that `resume()` after every episode would produce, and LeRobot's readers, `delete_episodes` and
   `split_dataset` work on it (tested).
+* Speed: `add_frame` copies each frame straight into preallocated per-episode columns (no per-frame dicts, no
+  LeRobot `add_frame`). For datasets without image / video features the episode files are written by the recorder's
+  own writer (`direct_writer`, default there): the same data / meta-episodes parquet files (schema, metadata,
+  values), the same `info.json` / `stats.json` bytes as LeRobot's `save_episode` (tested against it), with the
+  episode stats vectorised (`episode_stats`, bit-identical to `compute_episode_stats`); it replaces `info.json` /
+  `stats.json` atomically. Camera datasets go through LeRobot's writer (PNG staging, video encoding).
 """
 
 from __future__ import annotations
@@ -182,14 +188,49 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 def write_sidecar(root: Path, rows: list[dict]) -> None:
-    """Atomically (re)write `meta/dagger_episodes.parquet` from rows (dicts keyed by `SIDECAR_COLUMNS`)."""
-    import io
+    """Atomically (re)write `meta/dagger_episodes.parquet` from rows (dicts keyed by `SIDECAR_COLUMNS`).
 
-    df = sidecar_frame(rows)
-    buf = io.BytesIO()
-    df.to_parquet(buf, index=False)
+    The file is what `sidecar_frame(rows).to_parquet(index=False)` writes (same arrow schema, pandas metadata and
+    values), built with pyarrow directly (~10x faster than through pandas).
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    schema, conv = _sidecar_schema()
+    rows = sorted(rows, key=lambda r: int(r["episode_index"]))
+    cols = {c: [None if (v := r.get(c)) is None or _isna(v) else f(v) for r in rows] for c, f in conv.items()}
+    table = pa.Table.from_pydict(cols, schema=schema)
+    out = pa.BufferOutputStream()
+    pq.write_table(table, out)
     (Path(root) / "meta").mkdir(parents=True, exist_ok=True)
-    _atomic_write_bytes(Path(root) / SIDECAR, buf.getvalue())
+    _atomic_write_bytes(Path(root) / SIDECAR, out.getvalue().to_pybytes())
+
+
+_SIDECAR_SCHEMA = None
+
+
+def _sidecar_schema():
+    """The arrow schema (with pandas metadata) pandas gives `sidecar_frame(...)` (it does not depend on the rows),
+    and a Python converter per column."""
+    global _SIDECAR_SCHEMA
+    if _SIDECAR_SCHEMA is None:
+        import pyarrow as pa
+
+        schema = pa.Schema.from_pandas(sidecar_frame([]), preserve_index=False)
+        conv = {f.name: (int if pa.types.is_integer(f.type) else bool if pa.types.is_boolean(f.type) else str)
+                for f in schema}
+        _SIDECAR_SCHEMA = (schema, conv)
+    return _SIDECAR_SCHEMA
+
+
+def _isna(v) -> bool:
+    """NaN / pd.NA (a pandas round trip's missing values)."""
+    if isinstance(v, (str, int)):
+        return False
+    try:
+        return bool(v != v)
+    except (TypeError, ValueError):
+        return True  # pd.NA
 
 
 def sidecar_frame(rows: list[dict]):
@@ -326,6 +367,378 @@ class FrameValidator:
                     f"frame key {key!r}: value {int(arr[0])} is not a {_ENUMS[key].__name__} ({sorted(valid)})"
                 )
         return arr
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The episode buffer (validates while it copies each frame into preallocated columns)
+# ---------------------------------------------------------------------------------------------------------------
+
+
+class _EpisodeBuffer:
+    """Columnar buffer of the current episode: `add(frame)` validates one frame against the feature specs while
+    copying it into row `n` of preallocated per-key arrays, and only then advances `n`, so a rejected frame leaves no
+    trace. Float features of one dtype share one (capacity, width) block (finite-required keys first, NaN-allowed keys
+    last), so finiteness is two `np.isfinite` / `np.isinf` calls per frame; shape-(1,) features are (capacity, 1)
+    columns. Anything off the fast path (non-ndarray values, other dtypes/shapes, a failed check) goes through
+    `FrameValidator._value`, which accepts what it accepts and raises the message naming the key.
+    Images / video frames are kept as per-frame copies (they go through LeRobot's encoder).
+    """
+
+    def __init__(self, validator: FrameValidator, capacity: int = 256):
+        self._v = validator
+        feats = validator.features
+        self.required = [k for k in feats if k != schema.DAGGER_ROUND]
+        self._n_required = len(self.required)
+        self.image_keys = [k for k in self.required if feats[k]["dtype"] in ("image", "video")]
+        self._spec = {}  # key -> (shape, allowed dtype kinds)
+        for k in self.required:
+            dt = feats[k]["dtype"]
+            kinds = "b" if dt == "bool" else ("iu" if dt.startswith("int") else ("fiu" if dt.startswith("float") else ""))
+            self._spec[k] = (tuple(feats[k]["shape"]), kinds)
+        floats = [k for k in self.required if feats[k]["dtype"].startswith("float")]
+        self._float_groups = []  # (dtype, [keys], n_finite_width)
+        for dt in dict.fromkeys(feats[k]["dtype"] for k in floats):
+            keys = [k for k in floats if feats[k]["dtype"] == dt]
+            keys = [k for k in keys if k not in _NAN_ALLOWED] + [k for k in keys if k in _NAN_ALLOWED]
+            nf = sum(int(np.prod(feats[k]["shape"])) for k in keys if k not in _NAN_ALLOWED)
+            self._float_groups.append((np.dtype(dt), keys, nf))
+        self._others = [k for k in self.required if k not in floats and k not in self.image_keys]
+        self._array_keys = [k for k in self.required if k not in self.image_keys]
+        self._enums = [(k, {int(m) for m in _ENUMS[k]}) for k in self.required if k in _ENUMS]
+        self._alloc(capacity)
+
+    def _alloc(self, capacity: int, keep: int = 0) -> None:
+        feats = self._v.features
+        old = getattr(self, "cols", None)
+        self.capacity = capacity
+        self.cols: dict[str, np.ndarray] = {}
+        self._blocks = []
+        for dt, keys, nf in self._float_groups:
+            widths = [int(np.prod(feats[k]["shape"])) for k in keys]
+            block = np.empty((capacity, sum(widths)), dt)
+            off = 0
+            for k, w in zip(keys, widths, strict=True):
+                self.cols[k] = block[:, off:off + w]
+                off += w
+            self._blocks.append((block, nf))
+        for k in self._others:
+            self.cols[k] = np.empty((capacity, *feats[k]["shape"]), np.dtype(feats[k]["dtype"]))
+        self._plan = [(k, self.cols[k], *self._spec[k]) for k in self._array_keys]
+        self._checks = [(block, block[:, :nf], nf, block[:, nf:], nf < block.shape[1]) for block, nf in self._blocks]
+        if old is not None and keep:
+            for k, a in old.items():
+                self.cols[k][:keep] = a[:keep]
+        if old is None or not keep:
+            self.n = 0
+            self.images = {k: [] for k in self.image_keys}
+            self.tasks: dict[int, str] = {}
+            self.rounds: dict[int, int] = {}
+
+    def reset(self) -> None:
+        """Drop the buffered frames."""
+        self._alloc(max(256, self.capacity))
+
+    def take(self) -> tuple[int, dict[str, np.ndarray], dict[str, list], dict[int, str], dict[int, int]]:
+        """Hand the episode over (views of this episode's arrays) and start a fresh buffer."""
+        n, cols, images, tasks, rounds = self.n, self.cols, self.images, self.tasks, self.rounds
+        out = {k: a[:n] for k, a in cols.items()}
+        self._alloc(max(256, n + 16))
+        return n, out, images, tasks, rounds
+
+    def restore(self, n, cols, images, tasks, rounds) -> None:
+        """Undo `take` (the caller could not save the episode)."""
+        self._alloc(max(256, n + 16))
+        for k, a in cols.items():
+            self.cols[k][:n] = a
+        self.n, self.images, self.tasks, self.rounds = n, images, tasks, rounds
+
+    def add(self, frame: dict) -> None:
+        n = self.n
+        if n == self.capacity:
+            self._alloc(2 * self.capacity, keep=n)
+        has_task, has_round = "task" in frame, schema.DAGGER_ROUND in frame
+        if len(frame) - has_task - has_round != self._n_required:
+            self._v(frame)  # raises the missing / unexpected key message
+        slow = self._v._value
+        ndarray = np.ndarray
+        try:
+            for key, col, shape, kinds in self._plan:
+                v = frame[key]
+                if type(v) is ndarray and v.shape == shape and v.dtype.kind in kinds:
+                    col[n] = v
+                else:
+                    col[n] = slow(key, v)
+            imgs = {k: slow(k, frame[k]) for k in self.image_keys}
+        except KeyError:
+            self._v(frame)  # raises the missing key message
+            raise
+        count, isfinite, isinf = np.count_nonzero, np.isfinite, np.isinf
+        for block, finite, nf, nan_ok, has_nan_ok in self._checks:
+            if count(isfinite(finite[n])) != nf or (has_nan_ok and count(isinf(nan_ok[n]))):
+                for key, col, _, _ in self._plan:  # find the key; the slow path raises naming it
+                    if col.base is block:
+                        slow(key, frame[key])
+                raise FrameValidationError("frame has non-finite float values")  # not reached
+        for key, valid in self._enums:
+            if int(self.cols[key][n, 0]) not in valid:
+                slow(key, frame[key])
+        if has_task:
+            task = frame["task"]
+            if not isinstance(task, str):
+                raise FrameValidationError(f"frame key 'task' must be a str, got {type(task).__name__}")
+        rnd = slow(schema.DAGGER_ROUND, frame[schema.DAGGER_ROUND]) if has_round else None
+        # -- accepted: commit the row
+        for k, a in imgs.items():
+            self.images[k].append(a)
+        if has_task:
+            self.tasks[n] = task
+        if rnd is not None:
+            self.rounds[n] = int(rnd[0])
+        self.n = n + 1
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Episode statistics (vectorised, bit-identical to LeRobot 0.6.1's `compute_episode_stats` for non-image features)
+# ---------------------------------------------------------------------------------------------------------------
+
+_NUM_QUANTILE_BINS = 5000  # RunningQuantileStats' default
+
+
+def _linspace_at(start: np.ndarray, stop: np.ndarray, j: np.ndarray, num: int) -> np.ndarray:
+    """`np.linspace(start[d], stop[d], num)[j[..., d]]` per dimension d, without building the (d, num) array.
+
+    Follows numpy 2's linspace arithmetic exactly (per scalar call: `j * step + start`, or `j / div * delta + start`
+    when the step underflows to 0, and `stop` at `j == num - 1`), in the dtype of `start`.
+    """
+    dt = start.dtype
+    div = num - 1
+    delta = np.subtract(stop, start, dtype=dt)
+    step = delta / div
+    jf = j.astype(dt)
+    with np.errstate(all="ignore"):
+        out = np.where(step == 0, (jf / dt.type(div)) * delta + start, jf * step + start)
+    return np.where(j == div, stop, out).astype(dt, copy=False)
+
+
+def _group_stats(items: list[tuple[str, np.ndarray]], quantiles: list[float], scalar: bool) -> dict | None:
+    """LeRobot's `get_feature_stats(arr, axis=0, keepdims=arr.ndim == 1)` (N >= 2) for several features at once.
+
+    `items`: (key, batch) with batch the (N, d) array RunningQuantileStats sees, all of one dtype and all with d > 1
+    or all with d == 1 (`scalar`). Means are reduced in the layout numpy reduces LeRobot's per-feature arrays in (so the float
+    sums are the same: row-sequential for d > 1, pairwise over contiguous columns for d == 1); min / max / std
+    and the 5000-bin histogram quantiles are elementwise per dimension: each sample's bin is found arithmetically,
+    then corrected against the exact linspace edges, and the quantile bins are read from the sorted bin indices
+    instead of per-dimension `np.histogram` + `cumsum` + `searchsorted`.
+    """
+    nb = _NUM_QUANTILE_BINS
+    n = items[0][1].shape[0]
+    widths = [b.shape[1] for _, b in items]
+    batch = items[0][1] if len(items) == 1 else np.concatenate([b for _, b in items], axis=1)
+    d = batch.shape[1]
+    # (min / max too: which of 0.0 / -0.0 wins depends on the order)
+    if scalar and d > 1:  # d == 1 features: numpy reduces an (N, 1) array as a contiguous run, as rows of (d, N)
+        cols = np.ascontiguousarray(batch.T)
+        mean, mos = np.mean(cols, axis=1), np.mean(cols**2, axis=1)
+        mn, mx = np.min(cols, axis=1), np.max(cols, axis=1)
+    else:
+        mean, mos = np.mean(batch, axis=0), np.mean(batch**2, axis=0)
+        mn, mx = np.min(batch, axis=0), np.max(batch, axis=0)
+    mean += (mean - mean) * (n / n)  # RunningQuantileStats.update's running-mean step (same values recomputed)
+    mos += (mos - mos) * (n / n)
+    lo, hi = mn - 1e-10, mx + 1e-10  # np.linspace(min - 1e-10, max + 1e-10, nb + 1) per dimension
+    # Bin of each sample: np.histogram's rule e[i] <= x < e[i+1] (last bin closed); x outside [e[0], e[nb]] dropped.
+    with np.errstate(all="ignore"):
+        lo64, hi64 = lo.astype(np.float64), hi.astype(np.float64)
+        est = np.floor((batch.astype(np.float64) - lo64) / (hi64 - lo64) * nb)
+    est = np.clip(np.nan_to_num(est, nan=nb - 1, posinf=nb - 1, neginf=0), 0, nb - 1).astype(np.intp)
+    for _ in range(16):
+        low = batch < _linspace_at(lo, hi, est, nb + 1)
+        high = (est < nb - 1) & (batch >= _linspace_at(lo, hi, est + 1, nb + 1))
+        if not (low.any() or high.any()):
+            break
+        est = np.clip(est - low + high, 0, nb - 1)
+    else:  # pragma: no cover  (never seen; keep LeRobot's answer rather than a wrong one)
+        return None
+    valid = (batch >= lo) & (batch <= hi)
+    nan_dims = np.isnan(mn)  # NaN edges: np.histogram puts exactly the NaN samples into the last bin
+    if nan_dims.any():
+        isnan = np.isnan(batch)
+        valid = np.where(nan_dims, isnan, valid)
+        est = np.where(nan_dims & isnan, nb - 1, est)
+    s = np.sort(np.where(valid, est, nb + 1), axis=0)  # sorted bin indices, dropped samples last
+    m = valid.sum(axis=0)
+    rows = np.arange(d)
+    std = np.sqrt(np.maximum(0, mos - mean**2))
+    qs = {}
+    for q in quantiles:
+        target = q * n
+        k = int(np.ceil(target))
+        # searchsorted(cumsum(hist), target): the first bin whose cumulative count reaches k = the k-th smallest bin
+        idx = np.zeros(d, np.intp) if k <= 0 else np.where(k <= m, s[min(k, n) - 1, rows], nb)
+        i0 = np.minimum(idx, nb - 1)
+        cb = (s < idx).sum(axis=0).astype(np.float64)  # cumsum[idx - 1]
+        cib = (s == idx).sum(axis=0).astype(np.float64)  # cumsum[idx] - cumsum[idx - 1]
+        e_i, e_n = _linspace_at(lo, hi, i0, nb + 1), _linspace_at(lo, hi, i0 + 1, nb + 1)
+        with np.errstate(all="ignore"):
+            interp = e_i.astype(np.float64) + ((target - cb) / cib) * (e_n - e_i).astype(np.float64)
+        at_start, at_end = idx == 0, idx >= nb
+        plain = (at_start | at_end | (cib == 0))
+        qs[f"q{int(q * 100):02d}"] = (np.where(at_start, lo, np.where(at_end, hi, e_i)), plain, interp)
+    out, off = {}, 0
+    for (key, b), w in zip(items, widths, strict=True):
+        sl = slice(off, off + w)
+        off += w
+        st = {"min": mn[sl].copy(), "max": mx[sl].copy(), "mean": mean[sl].copy(), "std": std[sl].copy(),
+              "count": np.array([n])}
+        for name, (plain_v, plain, interp) in qs.items():
+            res = np.where(plain[sl], plain_v[sl].astype(np.float64), interp[sl])
+            # np.array() of the per-dimension scalars: edge dtype if no dimension interpolated, else float64
+            st[name] = res.astype(lo.dtype) if plain[sl].all() else res
+        out[key] = st
+    return out
+
+
+def episode_stats(data: dict[str, np.ndarray], features: dict[str, dict]) -> dict[str, dict[str, np.ndarray]]:
+    """Per-episode stats of numeric columns, equal (values, dtypes, shapes, key order) to LeRobot 0.6.1's
+    `compute_episode_stats(data, features)`, ~10x faster; image / video columns are not supported here.
+
+    `data`: key -> (N,) or (N, d) array, as LeRobot's episode buffer holds them (shape-(1,) features as (N,)).
+    """
+    from lerobot.datasets.compute_stats import DEFAULT_QUANTILES, compute_episode_stats, get_feature_stats
+
+    if any(features[k]["dtype"] in ("image", "video") for k in data):
+        raise ValueError("episode_stats handles numeric features only")
+    keys = [k for k in data if features[k]["dtype"] not in ("string", "language")]
+    if not keys or len(data[keys[0]]) < 2:
+        return compute_episode_stats(data, features)
+    groups: dict[tuple, list] = {}
+    out: dict[str, dict] = {}
+    for k in keys:
+        arr = np.asarray(data[k])
+        if arr.ndim > 2:
+            out[k] = get_feature_stats(arr, axis=0, keepdims=False, quantile_list=DEFAULT_QUANTILES)
+            continue
+        batch = arr.reshape(-1, 1) if arr.ndim == 1 else arr
+        batch = batch.astype(np.result_type(batch.dtype, np.float32), copy=False)
+        groups.setdefault((batch.dtype, batch.shape[1] == 1), []).append((k, batch))
+    for (_, scalar), items in groups.items():
+        res = _group_stats(items, DEFAULT_QUANTILES, scalar)
+        for k, _b in items:
+            one_d = np.asarray(data[k]).ndim == 1
+            if res is None:
+                out[k] = get_feature_stats(np.asarray(data[k]), axis=0, keepdims=one_d, quantile_list=DEFAULT_QUANTILES)
+            else:
+                out[k] = {name: (v if name == "count" or not one_d else v.reshape(1)) for name, v in res[k].items()}
+    return {k: out[k] for k in keys}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The direct episode writer (numeric features; what LeRobot 0.6.1's `save_episode` + `_rotate_files` write)
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _next_file(chunk: int, file: int, chunks_size: int) -> tuple[int, int]:
+    from lerobot.datasets.utils import update_chunk_file_indices
+
+    return update_chunk_file_indices(int(chunk), int(file), int(chunks_size))
+
+
+class _DirectWriter:
+    """Writes one episode's data file, meta-episodes file, tasks, `info.json` and `stats.json` exactly as LeRobot
+    0.6.1's `DatasetWriter.save_episode` followed by `_rotate_files` does for a dataset without image / video
+    features (same files, schemas, parquet options, values and stats), without building a HF `Dataset` per episode
+    or looking up the task of every frame. Keeps `ds.meta` (info, tasks, stats) current, as LeRobot does.
+    """
+
+    def __init__(self, ds):
+        from lerobot.datasets.feature_utils import get_hf_features_from_features
+
+        self.ds = ds
+        m = ds.meta
+        self.features = m.features
+        self.hf_features = get_hf_features_from_features(m.features)
+        self.arrow_schema = self.hf_features.arrow_schema
+        self.last = None  # the previous episode's file indices and end frame
+        if m.episodes is not None and len(m.episodes) > 0:
+            e = m.episodes[-1]
+            self.last = {k: int(e[k]) for k in ("data/chunk_index", "data/file_index", "meta/episodes/chunk_index",
+                                                "meta/episodes/file_index", "dataset_to_index")}
+
+    def write(self, ep: int, n: int, cols: dict[str, np.ndarray], tasks: list[str] | None, default_task: str) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+        from lerobot.datasets.compute_stats import aggregate_stats
+        from lerobot.datasets.utils import DEFAULT_EPISODES_PATH, INFO_PATH, STATS_PATH, flatten_dict, serialize_dict
+
+        m = self.ds.meta
+        root = Path(m.root)
+        episode_tasks = list({default_task}) if tasks is None else list(set(tasks))
+        m.save_episode_tasks(episode_tasks)  # writes meta/tasks.parquet when a task is new
+        if tasks is None or len(episode_tasks) == 1:
+            task_index = np.full(n, int(m.get_task_index(episode_tasks[0])), dtype=np.int64)
+        else:
+            lut = {t: int(m.get_task_index(t)) for t in episode_tasks}
+            task_index = np.array([lut[t] for t in tasks], dtype=np.int64)
+        start = 0 if self.last is None else self.last["dataset_to_index"]
+        # The episode buffer as LeRobot holds it before writing: shape-(1,) features as (N,) columns.
+        buf = {}
+        for key, ft in self.features.items():
+            if key == "timestamp":
+                buf[key] = np.arange(n) / m.fps  # float64, as np.stack of Python floats
+            elif key == "frame_index":
+                buf[key] = np.arange(n, dtype=np.int64)
+            elif key == "episode_index":
+                buf[key] = np.full(n, ep, dtype=np.int64)
+            elif key == "index":
+                buf[key] = np.arange(start, start + n, dtype=np.int64)
+            elif key == "task_index":
+                buf[key] = task_index
+            else:
+                a = cols[key]
+                buf[key] = a.reshape(n) if tuple(ft["shape"]) == (1,) else a
+        ep_stats = episode_stats(buf, self.features)
+
+        if self.last is None:
+            d_chunk, d_file, m_chunk, m_file = 0, 0, 0, 0
+        else:
+            d_chunk, d_file = _next_file(self.last["data/chunk_index"], self.last["data/file_index"], m.chunks_size)
+            m_chunk, m_file = _next_file(self.last["meta/episodes/chunk_index"], self.last["meta/episodes/file_index"],
+                                         m.chunks_size)
+        # Data file (the arrow table HF `Dataset.from_dict(..., features=hf_features)` builds).
+        arrays = []
+        for field in self.arrow_schema:
+            a = buf[field.name]
+            if pa.types.is_fixed_size_list(field.type):
+                arrays.append(pa.FixedSizeListArray.from_arrays(pa.array(np.ascontiguousarray(a).reshape(-1),
+                                                                         type=field.type.value_type), type=field.type))
+            else:
+                arrays.append(pa.array(a, type=field.type))
+        table = pa.Table.from_arrays(arrays, schema=self.arrow_schema)
+        path = root / m.data_path.format(chunk_index=d_chunk, file_index=d_file)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with pq.ParquetWriter(path, schema=table.schema, compression="snappy", use_dictionary=True) as w:
+            w.write_table(table)
+        # Meta-episodes file: the row `DatasetMetadata.save_episode` buffers, flushed by `_close_writer`.
+        row = {"episode_index": ep, "tasks": episode_tasks, "length": n, "data/chunk_index": d_chunk,
+               "data/file_index": d_file, "dataset_from_index": start, "dataset_to_index": start + n,
+               **flatten_dict({"stats": ep_stats}),
+               "meta/episodes/chunk_index": m_chunk, "meta/episodes/file_index": m_file}
+        mtable = pa.Table.from_pydict({k: [v.tolist() if isinstance(v, np.ndarray) else v] for k, v in row.items()})
+        mpath = root / DEFAULT_EPISODES_PATH.format(chunk_index=m_chunk, file_index=m_file)
+        mpath.parent.mkdir(parents=True, exist_ok=True)
+        with pq.ParquetWriter(mpath, schema=mtable.schema, compression="snappy", use_dictionary=True) as w:
+            w.write_table(mtable)
+        # info.json / stats.json (`DatasetMetadata.save_episode`).
+        m.info.total_episodes += 1
+        m.info.total_frames += n
+        m.info.total_tasks = len(m.tasks)
+        m.info.splits = {"train": f"0:{m.info.total_episodes}"}
+        # Same bytes as `write_info` / `write_stats`, but replaced atomically (never torn; no info backup needed).
+        _atomic_write_bytes(root / INFO_PATH, _json_indent4(m.info.to_dict()).encode())
+        m.stats = aggregate_stats([m.stats, ep_stats]) if m.stats is not None else ep_stats
+        _atomic_write_bytes(root / STATS_PATH, _json_indent4(serialize_dict(m.stats)).encode())
+        self.last = {"data/chunk_index": d_chunk, "data/file_index": d_file, "meta/episodes/chunk_index": m_chunk,
+                     "meta/episodes/file_index": m_file, "dataset_to_index": start + n}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -477,7 +890,83 @@ def _write_info_backup(root: Path, repo_id: str) -> None:
     """Atomically copy `info.json` (written non-atomically by LeRobot) to `meta/dagger_info.json`."""
     info = json.loads((root / "meta/info.json").read_text())
     doc = {"format": "lerobot-dagger", "version": 1, "repo_id": repo_id, "info": info}
-    _atomic_write_bytes(root / INFO_BACKUP, json.dumps(doc, indent=2).encode())
+    _atomic_write_bytes(root / INFO_BACKUP, json.dumps(doc).encode())  # compact: the C encoder
+
+
+def _json_indent4(obj) -> str:
+    """`json.dumps(obj, indent=4, ensure_ascii=False)`, byte for byte, for dicts (str keys) / lists / str / int /
+    float / bool / None: what LeRobot's `write_json` writes, without the pure-Python indenting encoder (~10x faster
+    on stats.json's long float lists). Anything else goes to `json.dumps` itself."""
+    from json.encoder import encode_basestring as enc_str
+
+    inf = float("inf")
+
+    def fl(o: float) -> str:
+        if o != o:
+            return "NaN"
+        if o == inf:
+            return "Infinity"
+        if o == -inf:
+            return "-Infinity"
+        return float.__repr__(o)
+
+    out: list[str] = []
+    app = out.append
+
+    def enc(o, level: int) -> None:
+        if isinstance(o, str):
+            app(enc_str(o))
+        elif o is None:
+            app("null")
+        elif o is True:
+            app("true")
+        elif o is False:
+            app("false")
+        elif isinstance(o, int):
+            app(int.__repr__(o))
+        elif isinstance(o, float):
+            app(fl(o))
+        elif isinstance(o, (list, tuple)):
+            if not o:
+                app("[]")
+                return
+            ind = "\n" + "    " * (level + 1)
+            try:
+                app("[" + ind + ("," + ind).join(map(fl, o)) + "\n" + "    " * level + "]")  # all floats
+                return
+            except TypeError:
+                pass
+            app("[")
+            for i, x in enumerate(o):
+                app("," + ind if i else ind)
+                enc(x, level + 1)
+            app("\n" + "    " * level + "]")
+        elif isinstance(o, dict):
+            if not o:
+                app("{}")
+                return
+            ind = "\n" + "    " * (level + 1)
+            app("{")
+            for i, (k, v) in enumerate(o.items()):
+                if type(k) is not str:
+                    raise _NotFast
+                app(("," + ind if i else ind) + enc_str(k) + ": ")
+                enc(v, level + 1)
+            app("\n" + "    " * level + "}")
+        else:
+            raise _NotFast
+
+    try:
+        enc(obj, 0)
+    except (_NotFast, RecursionError):
+        return json.dumps(obj, indent=4, ensure_ascii=False)
+    return "".join(out)
+
+
+class _NotFast(Exception):
+    pass
+
+
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -492,15 +981,18 @@ class DaggerRecorder:
     manager or call `close()`.
     """
 
-    def __init__(self, ds, *, task: str, background: bool, queue_size: int):
+    def __init__(self, ds, *, task: str, background: bool, queue_size: int, direct_writer: bool | None = None):
         self._ds = ds
         self.root = Path(ds.root)
         self.repo_id = ds.repo_id
         self.fps = int(ds.meta.fps)
         self.features = {k: v for k, v in ds.meta.features.items() if k not in _LEROBOT_DEFAULT}
         self.task = task
-        self._validate = FrameValidator(self.features)
-        self._frames: list[dict] = []
+        self._buf = _EpisodeBuffer(FrameValidator(self.features))
+        numeric = not any(f["dtype"] in ("image", "video") for f in self.features.values())
+        if direct_writer and not numeric:
+            raise ValueError("direct_writer=True needs a dataset without image / video features")
+        self._direct = _DirectWriter(ds) if (numeric if direct_writer is None else direct_writer) else None
         self._rows = read_sidecar_rows(self.root) or []
         self._next_episode = int(ds.meta.total_episodes)
         self._closed = False
@@ -529,6 +1021,7 @@ class DaggerRecorder:
         queue_size: int = 2,
         vcodec: str | None = None,
         image_writer_threads: int = 0,
+        direct_writer: bool | None = None,
     ) -> DaggerRecorder:
         """Create a new dataset at `root` (must not exist).
 
@@ -541,6 +1034,9 @@ class DaggerRecorder:
             background: save episodes in a writer thread (durable at `flush()`), else synchronously.
             queue_size: episodes that may wait for the writer before `save_episode` blocks (bounds memory).
             vcodec: video codec for camera streams (LeRobot's default "libsvtav1" when None; e.g. "h264").
+            direct_writer: write episodes with the recorder's own parquet writer (same files and values as LeRobot's
+                `save_episode`, ~20x faster) instead of LeRobot's; None = whenever there are no image / video features
+                (the only case it supports).
         """
         from lerobot.datasets import LeRobotDataset
 
@@ -560,7 +1056,7 @@ class DaggerRecorder:
         )
         _write_info_backup(root, repo_id)
         write_sidecar(root, [])
-        return cls(ds, task=task, background=background, queue_size=queue_size)
+        return cls(ds, task=task, background=background, queue_size=queue_size, direct_writer=direct_writer)
 
     @classmethod
     def open(
@@ -575,6 +1071,7 @@ class DaggerRecorder:
         queue_size: int = 2,
         vcodec: str | None = None,
         image_writer_threads: int = 0,
+        direct_writer: bool | None = None,
     ) -> DaggerRecorder:
         """Open an existing dataset to append episodes (LeRobot `resume`).
 
@@ -621,7 +1118,7 @@ class DaggerRecorder:
         )
         if task is None:
             task = str(ds.meta.tasks.index[-1]) if ds.meta.tasks is not None and len(ds.meta.tasks) else ""
-        return cls(ds, task=task, background=background, queue_size=queue_size)
+        return cls(ds, task=task, background=background, queue_size=queue_size, direct_writer=direct_writer)
 
     # -- frames ------------------------------------------------------------------------------------------------
 
@@ -631,16 +1128,16 @@ class DaggerRecorder:
         Raises `FrameValidationError` (naming the key) without buffering the frame.
         """
         self._check_open()
-        self._frames.append(self._validate(frame) | ({"task": frame["task"]} if "task" in frame else {}))
+        self._buf.add(frame)
 
     @property
     def num_buffered_frames(self) -> int:
         """Frames of the current (unsaved) episode."""
-        return len(self._frames)
+        return self._buf.n
 
     def discard_episode(self) -> None:
         """Drop the buffered frames of the current episode (nothing of it was written)."""
-        self._frames = []
+        self._buf.reset()
 
     def save_episode(self, meta: EpisodeMeta | None = None, *, wait: bool = False) -> int:
         """Queue the buffered episode for writing and return its episode index.
@@ -650,33 +1147,35 @@ class DaggerRecorder:
         that differs raises `ValueError`. `dagger_round` frames are filled from `meta.round` (or must equal it).
         """
         self._check_open()
-        if not self._frames:
+        if not self._buf.n:
             raise RecorderStateError("save_episode() with no buffered frames")
         meta = dataclasses.replace(meta or EpisodeMeta())
-        frames, self._frames = self._frames, []
-        col = lambda k: np.stack([f[k] for f in frames]).reshape(-1)  # noqa: E731
-        counts = episode_counts(col(schema.INTERVENTION), col(schema.CONTROL_SOURCE), col(schema.EXPERT_LABELED))
-        for k, v in counts.items():
-            given = getattr(meta, k)
-            if given is not None and int(given) != v:
-                self._frames = frames  # keep the episode: the caller may fix the meta and retry
-                raise ValueError(f"EpisodeMeta.{k}={given} but the frames give {v}; leave it None to derive it")
-            setattr(meta, k, v)
-        rnd = np.array([int(meta.round)], dtype=np.int64)
-        for i, f in enumerate(frames):
-            if schema.DAGGER_ROUND in f and int(f[schema.DAGGER_ROUND][0]) != int(meta.round):
-                self._frames = frames
-                raise ValueError(f"frame {i}: dagger_round={int(f[schema.DAGGER_ROUND][0])} but EpisodeMeta.round={meta.round}")
-            f[schema.DAGGER_ROUND] = rnd
-            f.setdefault("task", self.task)
+        taken = self._buf.take()
+        n, cols, images, tasks, rounds = taken
+        try:
+            counts = episode_counts(cols[schema.INTERVENTION], cols[schema.CONTROL_SOURCE], cols[schema.EXPERT_LABELED])
+            for k, v in counts.items():
+                given = getattr(meta, k)
+                if given is not None and int(given) != v:
+                    raise ValueError(f"EpisodeMeta.{k}={given} but the frames give {v}; leave it None to derive it")
+                setattr(meta, k, v)
+            for i, r in sorted(rounds.items()):
+                if r != int(meta.round):
+                    raise ValueError(f"frame {i}: dagger_round={r} but EpisodeMeta.round={meta.round}")
+        except ValueError:
+            self._buf.restore(*taken)  # keep the episode: the caller may fix the meta and retry
+            raise
+        cols[schema.DAGGER_ROUND] = np.full((n, 1), int(meta.round), dtype=np.int64)
+        task_list = [tasks.get(i, self.task) for i in range(n)] if tasks else None
         ep = self._next_episode
         self._next_episode += 1
+        item = (ep, n, cols, images, task_list, meta)
         if self._background:
-            self._queue.put((ep, frames, meta))
+            self._queue.put(item)
             if wait:
                 self.flush()
         else:
-            self._write_episode(ep, frames, meta)
+            self._write_episode(*item)
         return ep
 
     # -- writer ------------------------------------------------------------------------------------------------
@@ -695,17 +1194,25 @@ class DaggerRecorder:
             finally:
                 self._queue.task_done()
 
-    def _write_episode(self, ep: int, frames: list[dict], meta: EpisodeMeta) -> None:
+    def _write_episode(self, ep: int, n: int, cols: dict, images: dict, tasks: list[str] | None,
+                       meta: EpisodeMeta) -> None:
         ds = self._ds
         if ds.meta.total_episodes != ep:
             raise DaggerError(f"internal: writing episode {ep} but the dataset has {ds.meta.total_episodes}")
-        tasks = {f["task"] for f in frames}
-        for f in frames:
-            ds.add_frame(dict(f))  # LeRobot pops "task" from the dict it gets
-        ds.save_episode()
-        _rotate_files(ds)
-        _write_info_backup(self.root, self.repo_id)
-        row = sidecar_row(ep, len(frames), tasks.pop() if len(tasks) == 1 else json.dumps(sorted(tasks)), meta)
+        if self._direct is not None:
+            self._direct.write(ep, n, cols, tasks, self.task)  # info.json written atomically: no backup needed
+        else:  # image / video features: LeRobot's own writer (PNG staging, video encoding)
+            for i in range(n):
+                f = {k: a[i] for k, a in cols.items()}
+                for k, frames in images.items():
+                    f[k] = frames[i]
+                f["task"] = tasks[i] if tasks is not None else self.task
+                ds.add_frame(f)
+            ds.save_episode()
+            _rotate_files(ds)
+            _write_info_backup(self.root, self.repo_id)  # LeRobot writes info.json in place
+        names = {self.task} if tasks is None else set(tasks)
+        row = sidecar_row(ep, n, names.pop() if len(names) == 1 else json.dumps(sorted(names)), meta)
         self._rows.append(row)
         write_sidecar(self.root, self._rows)  # the commit point
 
@@ -732,9 +1239,9 @@ class DaggerRecorder:
         if self._closed:
             return
         self._closed = True
-        if self._frames:
-            logger.warning("close(): discarding %d frames of an unsaved episode", len(self._frames))
-            self._frames = []
+        if self._buf.n:
+            logger.warning("close(): discarding %d frames of an unsaved episode", self._buf.n)
+            self._buf.reset()
         try:
             if self._thread is not None:
                 self._queue.put(None)

@@ -225,3 +225,72 @@ def test_sigkill_keeps_saved_episodes(tmp_path, mode):
     t = read_episode_table(root)
     assert t["dagger_round"].tolist() == [1] * n + [2] and t["seed"].tolist()[:2] == [0, 1]
     assert not (root / "images").exists()
+
+
+def _same_parquet(a: Path, b: Path, drop=()) -> None:
+    import pyarrow.parquet as pq
+
+    ta, tb = pq.read_table(a), pq.read_table(b)
+    ta, tb = ta.drop([c for c in drop if c in ta.column_names]), tb.drop([c for c in drop if c in tb.column_names])
+    assert ta.schema.equals(tb.schema, check_metadata=True), a
+    # NaN-aware, bit-exact value comparison (json spells floats with repr, NaN as NaN, keeps -0.0)
+    assert json.dumps(ta.to_pylist()) == json.dumps(tb.to_pylist()), a
+
+
+def test_direct_writer_writes_what_lerobot_writes(tmp_path, env_frames):
+    """The recorder's own writer (default for numeric features) and LeRobot's `save_episode` give the same files."""
+    eps = [list(env_frames[0]), list(env_frames[1]), list(env_frames[0])]
+    eps[1][5] = {**eps[1][5], "task": "other"}  # a second task
+    st = eps[2][3]["observation.state"].copy()
+    st[0] = -0.0
+    eps[2][3] = {**eps[2][3], "observation.state": st}
+    roots = {}
+    for direct in (True, False):
+        root = roots[direct] = tmp_path / f"direct_{direct}"
+        with DaggerRecorder.create(root, repo_id="local/t", fps=50, features=FEATS, task="cube",
+                                   direct_writer=direct) as rec:
+            record(rec, eps[0])
+            record(rec, eps[1])
+        with DaggerRecorder.open(root, direct_writer=direct) as rec:  # resumed: new files, running stats
+            record(rec, eps[2], round=1)
+    a, b = roots[True], roots[False]
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    assert len([f for f in files if f.parts[0] == "data"]) == 3
+    for rel in files:
+        if rel.suffix == ".parquet":
+            _same_parquet(a / rel, b / rel, drop=("recorded_at",))
+        elif rel.name != "dagger_info.json":  # the recorder's own backup (totals only refreshed by LeRobot's path)
+            assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel  # info.json, stats.json: same bytes
+    assert load(a).num_episodes == 3
+
+
+def test_episode_stats_equal_lerobot_compute_episode_stats():
+    from lerobot.datasets.compute_stats import compute_episode_stats
+
+    from lerobot_dagger.recorder import episode_stats
+
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        n = [2, 3, 57, 400, 1001][seed % 5]
+        data, feats = {}, {}
+        x = (rng.standard_normal((n, 14)) * 10 ** rng.uniform(-6, 4)).astype(np.float32)
+        x[:, 2] = 0.25  # a constant dimension next to varying ones
+        if seed % 3 == 0:
+            x = np.round(x, 2)  # ties, -0.0
+        if seed % 2 == 0:
+            x[rng.random((n, 14)) < 0.3] = np.nan
+            x[:, 5] = np.nan
+        for k, v in {"vec": x, "vec2": x[:, :7].copy() * 3, "sc": x[:, 0].copy(), "flag": rng.random(n) < 0.3,
+                     "int": np.cumsum(rng.integers(0, 3, n)), "const": np.full(n, 7), "timestamp": np.arange(n) / 50}.items():
+            data[k] = v
+            feats[k] = {"dtype": {"b": "bool", "i": "int64"}.get(v.dtype.kind, "float32"),
+                        "shape": (v.shape[1],) if v.ndim == 2 else (1,)}
+        ref, got = compute_episode_stats(data, feats), episode_stats(data, feats)
+        assert list(ref) == list(got)
+        for f in ref:
+            assert list(ref[f]) == list(got[f])
+            for s in ref[f]:
+                r, g = np.asarray(ref[f][s]), np.asarray(got[f][s])
+                assert r.dtype == g.dtype and r.shape == g.shape, (seed, f, s)
+                assert np.array_equal(r, g, equal_nan=True) and np.array_equal(np.signbit(r), np.signbit(g)), (seed, f, s)
