@@ -20,7 +20,7 @@ policy:
   n_vae_encoder_layers: 2
   chunk_size: 20
   n_action_steps: 10
-  optimizer_lr: 0.0003
+  optimizer_lr: 0.001
   pretrained_backbone_weights: null
   push_to_hub: false
   device: cpu
@@ -30,7 +30,7 @@ strategy:
   schedule: linear
   slope: 0.25
 train:
-  steps: 800
+  steps: 600
   batch_size: 32
   warm_start: true
   log_freq: 200

@@ -18,7 +18,7 @@ policy:
   n_vae_encoder_layers: 2
   chunk_size: 20
   n_action_steps: 10
-  optimizer_lr: 0.0003
+  optimizer_lr: 0.001
   pretrained_backbone_weights: null
   push_to_hub: false
   device: cpu
@@ -31,7 +31,7 @@ strategy:
   min_takeover_steps: 10
 train:
   steps: 2000
-  batch_size: 64
+  batch_size: 32
   warm_start: true
   log_freq: 200
   view:

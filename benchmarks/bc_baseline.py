@@ -1,0 +1,92 @@
+"""BC baseline: record N expert demos, train a preset's policy on them, evaluate on M held-out seeds.
+
+What it does (nothing else):
+  1. records `--demos` expert demonstrations of the preset's task/observations into `<workdir>/demos`
+     (seeds `collection_seed(cfg.seed, 0, i)`, the same seeds as round 0 of `lerobot-dagger run`; an existing
+     dataset with those episodes is reused, see `collect_round`);
+  2. trains the preset's `policy` with its `train.steps` / `train.batch_size` from scratch through
+     `lerobot_dagger.training.train_policy` (LeRobot's trainer), view mode "all" (every demo frame is an expert
+     label, so "labels"/"weighted" would select the same frames);
+  3. evaluates the final checkpoint on `--eval-episodes` held-out seeds (`eval_seeds(cfg.seed, M)`, disjoint from
+     every collection seed) and prints the success rate with its Wilson 95% interval.
+
+Printed: the policy/train settings used, demo count/frames/expert successes, training steps, wall seconds and
+steps/s (whole `train()` call: dataset load and checkpoint save included), the final training loss, and
+success k/M with the interval. `--threads` sets torch's intra-op threads (1 is much faster than 2 when other
+processes share 2 cores; say what you used when you report a number).
+
+Usage:
+    MUJOCO_GL=egl HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 python benchmarks/bc_baseline.py \\
+        --config_path configs/transfer_cube_cpu.yaml --demos 50 --eval-episodes 40 [--steps N] [--workdir DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config_path", required=True, help="a RunConfig YAML (configs/*.yaml): task, policy, train")
+    ap.add_argument("--demos", type=int, default=50)
+    ap.add_argument("--eval-episodes", type=int, default=40)
+    ap.add_argument("--steps", type=int, default=None, help="override the preset's train.steps")
+    ap.add_argument("--workdir", default="/tmp/bc_baseline")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    args = ap.parse_args()
+
+    import torch
+
+    from lerobot_dagger.evaluate import evaluate
+    from lerobot_dagger.loop import collect_round, collection_seed, eval_seeds, load_config
+    from lerobot_dagger.strategies import BCConfig
+    from lerobot_dagger.training import TrainingViewConfig, train_policy
+
+    torch.set_num_threads(args.threads)
+    cfg = load_config(Path(args.config_path))
+    steps = args.steps or cfg.train.steps
+    work = Path(args.workdir)
+    demos = work / "demos"
+    seeds = [collection_seed(cfg.seed, 0, i) for i in range(args.demos)]
+    t0 = time.perf_counter()
+    counts = collect_round(demos, scene=cfg.scene, strategy=BCConfig(), round_index=0, seeds=seeds, checkpoint=None,
+                           expert=cfg.expert, features=cfg.features(), use_videos=cfg.use_videos,
+                           repo_id="local/bc_baseline_demos")
+    record_s = time.perf_counter() - t0
+
+    p = cfg.policy
+    keys = ("type", "dim_model", "dim_feedforward", "n_heads", "n_encoder_layers", "n_decoder_layers", "chunk_size",
+            "n_action_steps", "temporal_ensemble_coeff", "kl_weight", "dropout", "optimizer_lr", "optimizer_weight_decay")
+    settings = {k: getattr(p, k) for k in keys if hasattr(p, k)}
+    print(f"preset {args.config_path}: task={cfg.task} obs={cfg.obs_type} policy={json.dumps(settings)}")
+    print(f"train: steps={steps} batch_size={cfg.train.batch_size} seed={cfg.seed} view=all threads={args.threads}")
+    print(f"demos: {args.demos} recorded/reused in {record_s:.0f}s -> {demos}; counts of this call: {json.dumps(counts)}")
+
+    out = work / f"train_{int(time.time())}"
+    shutil.rmtree(out, ignore_errors=True)
+    res = train_policy(demos, repo_id="local/bc_baseline_demos", policy=p, output_dir=out, steps=steps,
+                       batch_size=cfg.train.batch_size, view=TrainingViewConfig(mode="all"), seed=cfg.seed,
+                       num_workers=cfg.train.num_workers, log_freq=cfg.train.log_freq)
+    print(f"trained {res.steps} steps on {res.num_frames} frames in {res.seconds:.0f}s "
+          f"({res.steps / res.seconds:.2f} steps/s, whole train() call), final loss {res.final_loss:.4f}")
+
+    t0 = time.perf_counter()
+    ev = evaluate(str(res.checkpoint_dir), cfg.scene, eval_seeds(cfg.seed, args.eval_episodes), progress=False)
+    print(f"eval: {ev.successes}/{ev.n_episodes} = {ev.success_rate:.1%} success, Wilson 95% "
+          f"[{ev.ci_low:.1%}, {ev.ci_high:.1%}], mean max reward stage {ev.mean_max_reward_stage:.2f}, "
+          f"held-out seeds eval_seeds({cfg.seed}, {args.eval_episodes}), {time.perf_counter() - t0:.0f}s")
+    print(f"checkpoint: {res.checkpoint_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
