@@ -235,6 +235,7 @@ class Expert:
         low, high = self._action_bounds()
         self.action_low, self.action_high = low, high
         self._queue: deque[np.ndarray] = deque()
+        self._contacts: dict[int, set[int]] = {}
 
     # ------------------------------------------------------------------------------------------- public API
     def act(self, state: SimState) -> np.ndarray:
@@ -308,14 +309,20 @@ class Expert:
             raise ValueError("State physics vector has non-finite values")
         mujoco.mj_setState(self.model, self.data, physics, _STATE_SPEC)
         mujoco.mj_forward(self.model, self.data)
+        self._read_contacts()
 
     def _touching(self, geom_a: int, geoms_b: frozenset[int]) -> bool:
+        """Whether geom `geom_a` touches any of `geoms_b` (from the contact list read once per restored state)."""
+        partners = self._contacts.get(geom_a)
+        return partners is not None and not partners.isdisjoint(geoms_b)
+
+    def _read_contacts(self) -> None:
         d = self.data
-        g1, g2 = d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon]
-        for a, b in zip(g1, g2, strict=True):
-            if (a == geom_a and b in geoms_b) or (b == geom_a and a in geoms_b):
-                return True
-        return False
+        contacts: dict[int, set[int]] = {}
+        for a, b in zip(d.contact.geom1[: d.ncon].tolist(), d.contact.geom2[: d.ncon].tolist(), strict=True):
+            contacts.setdefault(a, set()).add(b)
+            contacts.setdefault(b, set()).add(a)
+        self._contacts = contacts
 
     def _arm_readings(self, arm: str, object_geoms: frozenset[int]) -> dict:
         """Tool pose, finger slide / speed, and contacts of one arm with one object's geoms."""
