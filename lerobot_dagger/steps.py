@@ -10,6 +10,7 @@ Each is a draccus config parsed by `lerobot.configs.parser.wrap()` and a call in
 
 from __future__ import annotations
 
+import contextlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,32 +25,42 @@ DEFAULT_COLLECT_SEED = 0
 
 
 @dataclass
-class RecordDemosConfig(SceneConfig):
-    """Record expert demonstrations (round 0) into a new or existing LeRobot dataset."""
+class RecordingConfig(SceneConfig):
+    """What `record-demos` and `collect` share: where to record, how many episodes, the operator."""
 
     root: Path | None = None
     episodes: int = 10
     seed: int = DEFAULT_COLLECT_SEED
-    round: int = 0
     use_videos: bool = True
     num_envs: int = 1
     expert: ExpertSpec = field(default_factory=ExpertSpec)
+    # Live rerun view of the frames as they are recorded (saved to <root>.live.rrd when there is no display).
+    viz: bool = False
+
+    def live_view(self):
+        """A `LiveView` context when `viz` is on, else a no-op context yielding None."""
+        if not self.viz:
+            return contextlib.nullcontext()
+        from lerobot_dagger.rerun_view import LiveView
+
+        return LiveView(f"lerobot_dagger/{Path(self.root).name}", save_path=Path(f"{self.root}.live.rrd"), spawn=True)
 
 
 @dataclass
-class CollectConfig(SceneConfig):
+class RecordDemosConfig(RecordingConfig):
+    """Record expert demonstrations (round 0) into a new or existing LeRobot dataset."""
+
+    round: int = 0
+
+
+@dataclass
+class CollectConfig(RecordingConfig):
     """One round of corrections with a given policy checkpoint and strategy, appended as a new round."""
 
-    root: Path | None = None
     checkpoint: str | None = None
     strategy: StrategyConfig = field(default_factory=HGDAggerConfig)
-    episodes: int = 10
     # Round index of the new episodes; None = one more than the dataset's highest round.
     round: int | None = None
-    seed: int = DEFAULT_COLLECT_SEED
-    use_videos: bool = True
-    num_envs: int = 1
-    expert: ExpertSpec = field(default_factory=ExpertSpec)
 
 
 @dataclass
@@ -72,11 +83,12 @@ def record_demos(cfg: RecordDemosConfig) -> dict:
     if cfg.root is None:
         raise ConfigError("--root is required: the dataset folder to create or append to")
     seeds = [collection_seed(cfg.seed, cfg.round, i) for i in range(cfg.episodes)]
-    return collect_round(
-        Path(cfg.root), scene=cfg.scene, strategy=BCConfig(), round_index=cfg.round, seeds=seeds, checkpoint=None,
-        expert=cfg.expert, features=cfg.features(cfg.use_videos), use_videos=cfg.use_videos, num_envs=cfg.num_envs,
-        repo_id=f"local/{Path(cfg.root).name}",
-    )
+    with cfg.live_view() as live:
+        return collect_round(
+            Path(cfg.root), scene=cfg.scene, strategy=BCConfig(), round_index=cfg.round, seeds=seeds, checkpoint=None,
+            expert=cfg.expert, features=cfg.features(cfg.use_videos), use_videos=cfg.use_videos, num_envs=cfg.num_envs,
+            repo_id=f"local/{Path(cfg.root).name}", live=live,
+        )
 
 
 def collect(cfg: CollectConfig) -> dict:
@@ -91,11 +103,13 @@ def collect(cfg: CollectConfig) -> dict:
     table = read_episode_table(cfg.root)
     round_index = cfg.round if cfg.round is not None else int(table["dagger_round"].max()) + 1 if len(table) else 0
     seeds = [collection_seed(cfg.seed, round_index, i) for i in range(cfg.episodes)]
-    return collect_round(
-        Path(cfg.root), scene=cfg.scene, strategy=cfg.strategy, round_index=round_index, seeds=seeds,
-        checkpoint=cfg.checkpoint, expert=cfg.expert, features=cfg.features(cfg.use_videos), use_videos=cfg.use_videos,
-        num_envs=cfg.num_envs,
-    ) | {"round": round_index}
+    with cfg.live_view() as live:
+        counts = collect_round(
+            Path(cfg.root), scene=cfg.scene, strategy=cfg.strategy, round_index=round_index, seeds=seeds,
+            checkpoint=cfg.checkpoint, expert=cfg.expert, features=cfg.features(cfg.use_videos),
+            use_videos=cfg.use_videos, num_envs=cfg.num_envs, live=live,
+        )
+    return counts | {"round": round_index}
 
 
 def evaluate_checkpoint(cfg: EvalConfig) -> dict:
