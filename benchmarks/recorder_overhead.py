@@ -42,6 +42,7 @@ def run_loop(env, episodes: int, steps: int, rec: DaggerRecorder | None, feature
     """One run; returns wall time and the loop thread's time in frame building / add_frame / save_episode+close."""
     clock = time.perf_counter
     t_build = t_add = t_save = 0.0
+    cpu0, thread0 = time.process_time(), time.thread_time()
     t0 = clock()
     for ep in range(episodes):
         obs, _ = env.reset(seed=ep)
@@ -65,7 +66,9 @@ def run_loop(env, episodes: int, steps: int, rec: DaggerRecorder | None, feature
         ta = clock()
         rec.close()
         t_save += clock() - ta
-    return {"wall": clock() - t0, "build": t_build, "add": t_add, "save": t_save}
+    wall = clock() - t0
+    return {"wall": wall, "cpu": time.process_time() - cpu0, "thread": time.thread_time() - thread0,
+            "build": t_build, "add": t_add, "save": t_save}
 
 
 def main() -> None:
@@ -111,6 +114,12 @@ def main() -> None:
                          f"{m['add'] / n_frames * 1e6:.0f} us per step, save_episode+close {m['save'] / args.episodes * 1e3:.1f}"
                          f" ms per episode")
             print(line)
+        cpu = {v: float(np.median([x["cpu"] for x in res[v]])) for v in variants}
+        thr = {v: float(np.median([x["thread"] for x in res[v]])) for v in variants}
+        print("  CPU time (median; less sensitive to other load on the machine than wall time):")
+        for v in variants:
+            print(f"    {v:<11} process {cpu[v]:6.2f} s (overhead {100 * (cpu[v] / cpu['baseline'] - 1):+6.1f} %), "
+                  f"loop thread {thr[v]:6.2f} s (overhead {100 * (thr[v] / thr['baseline'] - 1):+6.1f} %)")
         print("  runs (s): " + "; ".join(f"{v}: " + ", ".join(f"{x['wall']:.2f}" for x in res[v]) for v in variants))
         env.close()
         if args.video_frames <= 0:

@@ -71,6 +71,8 @@ SIDECAR_COLUMNS = [
 _NAN_ALLOWED = {schema.GATE_SCORE, schema.POLICY_ACTION, schema.EXPERT_ACTION}
 _ENUMS = {schema.CONTROL_SOURCE: schema.ControlSource, schema.SEGMENT: schema.Segment}
 _LEROBOT_DEFAULT = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
+#: GIL switch interval (s) while the background writer works (`sys.setswitchinterval`; restored after each episode).
+WRITER_SWITCH_INTERVAL = 0.0005
 
 
 class RecorderStateError(DaggerError, RuntimeError):
@@ -1181,17 +1183,24 @@ class DaggerRecorder:
     # -- writer ------------------------------------------------------------------------------------------------
 
     def _worker(self) -> None:
+        import sys
+
         while True:
             item = self._queue.get()
+            old_interval = sys.getswitchinterval()
             try:
                 if item is None:
                     return
                 if self._error is None:  # after a failure, later episodes are not written (they'd be misnumbered)
+                    # While the writer holds the GIL, the loop thread waits up to the switch interval (5 ms by default)
+                    # each time it comes back from GIL-free simulation code; a short interval bounds those stalls.
+                    sys.setswitchinterval(min(old_interval, WRITER_SWITCH_INTERVAL))
                     self._write_episode(*item)
             except BaseException as e:  # noqa: BLE001  (re-raised in the caller's thread)
                 logger.exception("Writing an episode failed")
                 self._error = e
             finally:
+                sys.setswitchinterval(old_interval)
                 self._queue.task_done()
 
     def _write_episode(self, ep: int, n: int, cols: dict, images: dict, tasks: list[str] | None,

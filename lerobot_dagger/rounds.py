@@ -539,6 +539,37 @@ def aggregate(
 merge = aggregate
 
 
+def delete_episodes(root: str | Path, episode_indices, out_root: str | Path, *, repo_id: str | None = None) -> Path:
+    """Write a copy of the dataset at `root` without `episode_indices` to `out_root` (must not exist), with LeRobot's
+    `dataset_tools.delete_episodes`, and carry the per-episode table over: the kept episodes' sidecar rows,
+    renumbered like LeRobot renumbers the episodes (consecutively, in order). `root` is not modified.
+
+    `repo_id` defaults to "<source repo_id>_del". Raises `ValueError` (LeRobot's) for unknown indices, an empty list
+    or deleting every episode, before anything is written.
+    """
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets.dataset_tools import delete_episodes as lerobot_delete_episodes
+
+    from lerobot_dagger.recorder import _repo_id_of, _write_info_backup, write_sidecar
+
+    root, out_root = Path(root), Path(out_root)
+    if out_root.exists():
+        raise FileExistsError(f"{out_root} exists; delete_episodes writes a new dataset")
+    drop = sorted({int(e) for e in episode_indices})
+    table = read_episode_table(root)
+    src_repo = _repo_id_of(root)
+    repo_id = repo_id or f"{src_repo}_del"
+    ds = LeRobotDataset(src_repo, root=root, video_backend="pyav")
+    lerobot_delete_episodes(ds, drop, output_dir=out_root, repo_id=repo_id)
+    _fix_meta_episode_pointers(out_root)
+    restore_nans(out_root)
+    kept = table[~table["episode_index"].isin(drop)].sort_values("episode_index").reset_index(drop=True)
+    kept["episode_index"] = np.arange(len(kept), dtype=np.int64)
+    write_sidecar(out_root, [{k: (None if _isna(v) else v) for k, v in r.items()} for r in kept.to_dict("records")])
+    _write_info_backup(out_root, repo_id)
+    return out_root
+
+
 def _isna(v) -> bool:
     try:
         return bool(pd.isna(v))

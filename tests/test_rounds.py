@@ -178,3 +178,32 @@ def test_stock_lerobot_train_runs_on_the_merged_dataset(datasets, tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert "step:3" in (res.stdout + res.stderr).replace(" ", "") or "End of training" in res.stdout + res.stderr
+
+
+def test_delete_episodes_carries_the_episode_table(datasets, frames, tmp_path):
+    import warnings
+
+    from lerobot.datasets import LeRobotDataset
+
+    from lerobot_dagger.rounds import delete_episodes
+
+    src = datasets["dagger"]  # episodes 0, 1 (round 1, seeds 0, 1), 2 (round 2, seed 5); a resumed dataset
+    before = {p: p.stat().st_mtime_ns for p in src.rglob("*")}
+    with pytest.raises(ValueError):
+        delete_episodes(src, [7], tmp_path / "never")
+    out = delete_episodes(src, [1], tmp_path / "del")
+    assert {p: p.stat().st_mtime_ns for p in src.rglob("*")} == before  # the source is untouched
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the sidecar is consistent: no fallback to the derived table
+        t = read_episode_table(out)
+    assert t["episode_index"].tolist() == [0, 1] and t["dagger_round"].tolist() == [1, 2]
+    assert t["seed"].tolist() == [0, 5] and t["strategy"].tolist() == ["hg_dagger", "hg_dagger"]
+    assert t["length"].tolist() == [30, 30] and t["n_interventions"].tolist() == [1, 1]
+    ds = LeRobotDataset("local/dagger_del", root=out, video_backend="pyav")
+    assert ds.num_episodes == 2 and len(ds) == 60 and int(ds[45]["dagger_round"]) == 2
+    assert bool(np.isnan(ds[31]["expert_action"].numpy()).all())  # NaN ("absent") survives
+    with DaggerRecorder.open(out) as rec:  # the result is a valid recorder dataset: append to it
+        for fr in frames[1]:
+            rec.add_frame(fr)
+        rec.save_episode(EpisodeMeta(round=3))
+    assert read_episode_table(out)["dagger_round"].tolist() == [1, 2, 3]
