@@ -554,30 +554,26 @@ def _check_dataset_root(root: Path) -> None:
 def episodes_for_rounds(dataset_root: str | Path, rounds: Sequence[int] | None) -> list[int] | None:
     """Episode indices of `dataset_root` whose `dagger_round` is in `rounds` (sorted); None if `rounds` is None.
 
-    Reads the `episode_index` / `dagger_round` columns of `data/**/*.parquet` (not the per-episode stats, so it
-    also works on datasets whose stats were not recomputed). Raises `DatasetMismatchError` if the dataset has
+    Uses the dataset's episode table (`lerobot_dagger.rounds.read_episode_table`: the sidecar, or the table derived
+    from the per-frame columns when there is none). Raises `DatasetMismatchError` if the dataset has
     no `dagger_round` column and `ConfigError` (naming the rounds present) if no episode matches.
     """
     if rounds is None:
         return None
-    import pyarrow.parquet as pq
+    from lerobot_dagger import rounds as rounds_table
 
     root = Path(dataset_root)
     _check_dataset_root(root)
     info = json.loads((root / "meta" / "info.json").read_text())
     if DAGGER_ROUND not in info["features"]:
         raise DatasetMismatchError(f"Dataset {root} has no {DAGGER_ROUND!r} column; cannot select rounds {list(rounds)}")
-    ep_round: dict[int, int] = {}
-    for path in sorted((root / "data").rglob("*.parquet")):
-        t = pq.read_table(path, columns=["episode_index", DAGGER_ROUND])
-        eps = t.column("episode_index").to_numpy()
-        rnd = np.asarray(t.column(DAGGER_ROUND).to_pylist()).reshape(len(eps), -1)[:, 0]
-        for e, r in zip(eps.tolist(), rnd.tolist(), strict=True):
-            ep_round.setdefault(int(e), int(r))
-    wanted = {int(r) for r in rounds}
-    selected = sorted(e for e, r in ep_round.items() if r in wanted)
+    with warnings.catch_warnings():  # a dataset without the sidecar: the table derived from the frames is exact
+        warnings.simplefilter("ignore")
+        table = rounds_table.read_episode_table(root)
+    selected = rounds_table.episodes_for_rounds(table, rounds)
     if not selected:
-        raise ConfigError(f"rounds={sorted(wanted)} selects no episode of {root}; rounds present: {sorted(set(ep_round.values()))}")
+        present = sorted({int(r) for r in table["dagger_round"]})
+        raise ConfigError(f"rounds={sorted({int(r) for r in rounds})} selects no episode of {root}; rounds present: {present}")
     return selected
 
 
