@@ -262,9 +262,11 @@ def test_camera_observations_end_to_end(tmp_path):
     assert "observation.images.top" in config["input_features"]
 
 
-def test_unstable_simulation_ends_the_episode_not_the_run():
+def test_unstable_simulation_ends_the_episode_not_the_run(tmp_path, monkeypatch):
     """A learner that commands violent jumps diverges MuJoCo: the episode ends early as a failure, frames kept."""
     from lerobot_dagger.strategies import BCConfig, make_strategy
+
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT into the working directory on warnings
 
     class Violent:  # a "policy" slamming joint targets across their whole range every step
         def __init__(self, env):
