@@ -1,7 +1,8 @@
 # Transfer cube, state observations, a small ACT on CPU (2 cores): 4 rounds of HG-DAgger after 20 demos.
 # BC tuning (issue 5, 50 demos, 40 held-out seeds, 2 shared cores, 1 torch thread): lr 1e-3 / batch 32 / chunk 20 / 10
 # action steps gave 15/40 (37.5%, Wilson [24%, 53%]) after 3000 steps from scratch; 2000 steps here keep 5 trainings
-# within the hour. Temporal ensembling (0.01) was worse (3/40 on a 1500-step model); 60% was not reached.
+# within the hour, but measured from scratch they gave only 6/40 (15%, [7%, 29%]); warm starts add 2000 per round.
+# Temporal ensembling (0.01) was worse (3/40 on a 1500-step model); 60% was not reached.
 output_dir: outputs/transfer_cube_cpu
 task: transfer_cube
 obs_type: state
