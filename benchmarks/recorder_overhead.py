@@ -10,6 +10,8 @@ variant. The recorded variants build the frame dicts (`observation_to_frame` + t
 `add_frame` per step and `save_episode` per episode, and include `close()`, i.e. until every episode is durable.
 It reports the median and minimum wall time per variant, the overhead against the baseline (medians), and where the
 recorded variants spend their extra time in the loop thread (frame building, `add_frame`, `save_episode` / `close`).
+Part 1b does the same for the product's own collection loop (`lerobot_dagger.collect.run_episode` with the
+expert labelling and acting at every step, as when recording demonstrations): not recording vs recording.
 Part 2 records `video-frames` frames of one 240x320 camera per codec and reports encode throughput (frames / s of
 `save_episode`+`flush`, PNG staging included) against the 50 fps real-time bar.
 """
@@ -122,6 +124,45 @@ def main() -> None:
                   f"loop thread {thr[v]:6.2f} s (overhead {100 * (thr[v] / thr['baseline'] - 1):+6.1f} %)")
         print("  runs (s): " + "; ".join(f"{v}: " + ", ".join(f"{x['wall']:.2f}" for x in res[v]) for v in variants))
         env.close()
+
+        # Part 1b: the product's own state-only collection loop (lerobot_dagger.collect.run_episode: the expert
+        # labels every state and acts, as when recording demonstrations), without vs with recording.
+        from lerobot_dagger.collect import ExpertSpec, SceneConfig, run_episode
+        from lerobot_dagger.strategies import BCConfig, make_strategy
+
+        scene = SceneConfig(episode_length=args.steps)
+        cenv, expert, strategy = scene.make_env(), ExpertSpec().make("transfer_cube"), make_strategy(BCConfig(), 0)
+
+        def run_collect(name: str, episodes: int) -> float:
+            rec = None
+            if name != "baseline":
+                rec = DaggerRecorder.create(tmp / f"c{name}_{time.time_ns()}", repo_id="local/bench", fps=50,
+                                            features=feats, task="cube", background=(name == "background"))
+            t0 = time.perf_counter()
+            for ep in range(episodes):
+                result = run_episode(cenv, 1000 + ep, strategy=strategy, expert=expert,
+                                     features=feats if rec is not None else None)
+                if rec is not None:
+                    for frame in result.frames:
+                        rec.add_frame(frame)
+                    rec.save_episode(EpisodeMeta(round=0, strategy="bc", seed=1000 + ep, success=result.success))
+            if rec is not None:
+                rec.close()
+            return time.perf_counter() - t0
+
+        for name in variants:
+            run_collect(name, 1)
+        cres: dict[str, list[float]] = {v: [] for v in variants}
+        for r in range(args.rounds):
+            for name in variants[r % 3:] + variants[:r % 3]:
+                cres[name].append(run_collect(name, args.episodes))
+        cmed = {v: float(np.median(cres[v])) for v in variants}
+        print(f"collection loop (lerobot_dagger.collect.run_episode, expert demonstrations, episodes end on success), "
+              f"{args.episodes} episodes, {args.rounds} rounds (rotating order):")
+        for v in variants:
+            print(f"  {v:<11} median {cmed[v]:6.2f} s  min {min(cres[v]):6.2f} s  "
+                  f"overhead {100 * (cmed[v] / cmed['baseline'] - 1):+6.1f} %")
+        cenv.close()
         if args.video_frames <= 0:
             return
 

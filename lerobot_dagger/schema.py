@@ -25,6 +25,7 @@ prefix, and these must never become policy inputs or outputs.
 
 from __future__ import annotations
 
+import functools
 from enum import IntEnum
 
 import numpy as np
@@ -127,23 +128,39 @@ def observation_features(
     return features
 
 
+_OBS_SOURCES = {OBS_STATE: "agent_pos", OBS_VELOCITY: "agent_vel", OBS_ENV_STATE: "environment_state"}
+
+
+@functools.lru_cache(maxsize=64)
+def _frame_plan(keys: tuple[str, ...]) -> tuple[tuple[str, str, bool], ...]:
+    """(feature key, observation key or camera, is_image) for the observation features among `keys`."""
+    plan = []
+    for key in keys:
+        if key in _OBS_SOURCES:
+            plan.append((key, _OBS_SOURCES[key], False))
+        elif key.startswith(f"{OBS_IMAGES}."):
+            plan.append((key, key[len(OBS_IMAGES) + 1 :], True))
+    return tuple(plan)
+
+
 def observation_to_frame(obs: dict, features: dict[str, dict]) -> dict[str, np.ndarray]:
     """Map one env observation (gym-aloha keys) to the LeRobot frame keys present in `features`.
 
-    Pure: returns new arrays, never views of `obs`. Keys of `obs` not in `features` are ignored; a feature
-    missing from `obs` raises KeyError naming it.
+    `observation.state` ← `agent_pos`, `observation.velocity` ← `agent_vel`, `observation.environment_state` ←
+    `environment_state` (float32), `observation.images.<cam>` ← `pixels[<cam>]` (or `<cam>` for obs_type="pixels";
+    uint8 (H, W, 3)). Pure: returns new arrays, never views of `obs`. Keys of `obs` not in `features` are ignored;
+    a feature missing from `obs` raises KeyError naming it.
     """
-    pixels = obs.get("pixels", {}) if "pixels" in obs else {k: v for k, v in obs.items() if isinstance(v, np.ndarray) and v.ndim == 3}
-    sources = {OBS_STATE: "agent_pos", OBS_VELOCITY: "agent_vel", OBS_ENV_STATE: "environment_state"}
     frame = {}
-    for key, spec in features.items():
-        if key in sources:
-            if sources[key] not in obs:
-                raise KeyError(f"Observation has no {sources[key]!r} for feature {key!r} (keys: {sorted(obs)})")
-            frame[key] = np.asarray(obs[sources[key]], dtype=np.float32).copy()
-        elif key.startswith(f"{OBS_IMAGES}."):
-            cam = key[len(OBS_IMAGES) + 1 :]
-            if cam not in pixels:
-                raise KeyError(f"Observation has no camera {cam!r} for feature {key!r} (cameras: {sorted(pixels)})")
-            frame[key] = np.asarray(pixels[cam], dtype=np.uint8).copy()
+    for key, source, is_image in _frame_plan(tuple(features)):
+        if is_image:
+            pixels = obs["pixels"] if "pixels" in obs else obs
+            if source not in pixels:
+                cams = sorted(k for k, v in pixels.items() if getattr(v, "ndim", 0) == 3)
+                raise KeyError(f"Observation has no camera {source!r} for feature {key!r} (cameras: {cams})")
+            frame[key] = np.array(pixels[source], dtype=np.uint8)
+        else:
+            if source not in obs:
+                raise KeyError(f"Observation has no {source!r} for feature {key!r} (keys: {sorted(obs)})")
+            frame[key] = np.array(obs[source], dtype=np.float32)  # np.array copies
     return frame
