@@ -597,6 +597,8 @@ class InsertionExpert(Expert):
     INSERTED = 0.085
     #: Lateral peg-socket alignment (m) needed to move in.
     ALIGN_TOL = 0.004
+    #: Lateral error (m) within which a peg already moving in keeps going (clearance in the socket: 8 mm).
+    CONTINUE_TOL = 0.0065
     #: Grasp points along each object's axis (m) from its centre, towards the arm holding it, and heights.
     GRASP_ALONG = 0.02
     GRASP_DZ = 0.012
@@ -687,8 +689,11 @@ class InsertionExpert(Expert):
         lateral = float(np.linalg.norm(rel - along * s_axis))
         misaligned = float(np.linalg.norm(v))
         in_line = lateral < self.ALIGN_TOL and misaligned < 0.05
+        # Already moving in from the stand-off: keep going within the looser CONTINUE_TOL (the first step in
+        # sags the tool a millimetre or two; falling back to APPROACH there made the arm chatter for good).
+        moving_in = along < self.STANDOFF - 0.003 and lateral < self.CONTINUE_TOL and misaligned < 0.05
         inside = along < self.STANDOFF - 0.02 and lateral < 0.008  # tip already past the opening region
-        if (in_line and along < self.STANDOFF + 0.02) or inside:
+        if (in_line and along < self.STANDOFF + 0.02) or moving_in or inside:
             goal, phase = socket + self.INSERTED * s_axis, ArmPhase.ENGAGE
             if along <= self.INSERTED + 0.005:
                 phase = ArmPhase.HOLD
