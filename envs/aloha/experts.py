@@ -105,6 +105,16 @@ NEUTRAL_ROT = {"left": np.eye(3), "right": _rz(np.pi)}
 _FLIP_X = np.diag([1.0, -1.0, -1.0])
 
 
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The minimal rotation taking unit vector `a` onto unit vector `b` (identity when they are opposite)."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if c <= -0.999:
+        return np.eye(3)
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
 def _wrap(a: float, period: float) -> float:
     """Wrap angle `a` into [-period/2, period/2)."""
     return (a + period / 2) % period - period / 2
@@ -653,7 +663,13 @@ class InsertionExpert(Expert):
         if left_holds:
             near = np.linalg.norm(socket - self.SOCKET_GOAL) < 0.03
             phase = ArmPhase.HOLD if near else ArmPhase.CARRY
-            l_plan = self._shift_plan(phase, left, socket, self.SOCKET_GOAL, self.PICK_ROT["left"], CLOSED)
+            # Keep the socket's axis level and along x, whatever it slipped to in the grip (a tilted socket
+            # asks the peg arm for an orientation its friction-bound wrist reaches only slowly): rotate the
+            # gripper by the rotation taking the socket's axis onto +x, about the socket centre.
+            s_axis = self._axis_towards(r["socket_rot"], np.array([1.0, 0.0, 0.0]))
+            level = _rotation_between(s_axis, np.array([1.0, 0.0, 0.0]))
+            tool_goal = self.SOCKET_GOAL + level @ (left["pos"] - socket)
+            l_plan = _Plan(phase, tool_goal, level @ left["rot"], CLOSED)
         elif left["grasp"]:
             l_plan = _Plan(ArmPhase.CLOSE, left["pos"], left["rot"], CLOSED)
         else:
