@@ -433,8 +433,10 @@ class Expert:
             if self._needs_home(arm):
                 qa = self.data.qpos[ARM_QPOS[arm]]
                 way = START_ARM_POSE[ARM_QPOS[arm]] - qa
-                # Straight towards the start pose in joint space (so the velocity it causes points home).
-                step = way * min(1.0, HOME_STEP * self.skill / max(float(np.abs(way).max()), 1e-9))
+                # Each joint steps by up to HOME_STEP: a full step per joint (rather than one straight joint-space
+                # line) keeps every joint's command error large enough to break its friction (a folded elbow at
+                # its limit stays jammed otherwise).
+                step = np.clip(way, -HOME_STEP * self.skill, HOME_STEP * self.skill)
                 # The gripper does what the task phase says: an arm holding its object keeps it on the way home.
                 plans[arm] = _Plan(ArmPhase.HOME, r[arm]["pos"], r[arm]["rot"], plans[arm].gripper, joints=qa + step)
         return plans
