@@ -52,8 +52,8 @@ class IKSettings:
     wrist_rotate_posture_cost: posture cost of wrist rotate (default: the weak `posture_cost`, so that rolls
         such as the transfer-cube left arm's 90° are free; the insertion expert raises it, which measurably
         helps its peg alignment: 35/40 vs 21/30 successes).
-    iterations: QP solves per call; each integrates a full step (dt = 1), two are enough for targets a few
-        centimetres away (sim-facts: 0.47 ms per label with two).
+    iterations: linear solves per call; each integrates a full step (dt = 1), two are enough for targets a
+        few centimetres away.
     damping: Levenberg-Marquardt damping of the QP (regularizes near singularities).
     """
 
@@ -64,6 +64,10 @@ class IKSettings:
     wrist_rotate_posture_cost: float | None = None
     iterations: int = 2
     damping: float = 1e-4
+    #: Skip the remaining iterations when, at the start of one, every gripper link is already within this
+    #: position (m) and rotation (rad) error of its target (one linear step is then exact to ~1e-5 m).
+    converged_pos: float = 0.003
+    converged_rot: float = 0.01
 
 
 def so3_log(rot: np.ndarray) -> np.ndarray:
@@ -150,6 +154,7 @@ class BimanualIK:
         self._jacp = np.zeros((3, model.nv))
         self._jacr = np.zeros((3, model.nv))
         self._eye = np.eye(6)
+        self._conv_pos2, self._conv_rot2 = settings.converged_pos**2, settings.converged_rot**2
 
     @staticmethod
     def link_target(tool_pos: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -165,7 +170,8 @@ class BimanualIK:
             targets: arm name → (tool position (3,), rotation (3, 3)) for each arm in `ARMS`.
 
         Returns:
-            (nq,) qpos after `settings.iterations` damped least-squares steps; only the arm joints change.
+            (nq,) qpos after `settings.iterations` damped least-squares steps (one when both links start within
+            `converged_pos` / `converged_rot` of their targets); only the arm joints change.
         """
         missing = [arm for arm in ARMS if arm not in targets]
         if missing:
@@ -174,7 +180,10 @@ class BimanualIK:
         q = np.array(qpos, dtype=np.float64)
         links = {arm: self.link_target(*targets[arm]) for arm in ARMS}
         damping = self.settings.damping
+        small = True
         for it in range(self.settings.iterations):
+            if it > 0 and small:
+                break
             d.qpos[:] = q
             mujoco.mj_kinematics(m, d)
             mujoco.mj_comPos(m, d)
@@ -185,6 +194,7 @@ class BimanualIK:
                 err = np.empty(6)
                 err[:3] = pos_t - d.xpos[body]
                 err[3:] = so3_log(rot_t @ d.xmat[body].reshape(3, 3).T)
+                small = small and err[:3] @ err[:3] < self._conv_pos2 and err[3:] @ err[3:] < self._conv_rot2
                 mujoco.mj_jacBody(m, d, self._jacp, self._jacr, body)
                 jac = np.vstack([self._jacp[:, idx], self._jacr[:, idx]])
                 jw = jac.T * self._task_w
