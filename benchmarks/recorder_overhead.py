@@ -20,6 +20,9 @@ from __future__ import annotations
 
 import argparse
 import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering of the camera part; before mujoco is imported
+
 import shutil
 import tempfile
 import time

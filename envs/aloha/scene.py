@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import importlib.util
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -112,7 +113,14 @@ class SceneRenderer:
         model.vis.quality.offsamples = 4 if self.settings.multisampling else 0
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, self.height)
-        renderer = mujoco.Renderer(model, self.height, self.width)
+        try:
+            renderer = mujoco.Renderer(model, self.height, self.width)
+        except mujoco.FatalError as err:
+            raise RuntimeError(
+                f"Cannot create an OpenGL context for rendering (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}). Without a "
+                "display, set MUJOCO_GL=egl in the environment before mujoco is imported (the lerobot-dagger CLI "
+                "does this itself when DISPLAY is unset)."
+            ) from err
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = self.settings.shadows
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = self.settings.reflections
         return renderer
