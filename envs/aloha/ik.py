@@ -7,7 +7,7 @@ it is given (no warm start carried between calls), so an expert built on it stay
 Frames and units: positions in metres in the world frame, orientations as (3, 3) rotation matrices
 (world-from-gripper). The *tool point* is a point fixed in each `gripper_link` body, `TOOL_OFFSET` along its
 local x axis (the fingers span 0.064-0.154 m along that axis and close along local y, see
-/work/shared/docs/sim-facts.md); targets are expressed for the tool point and converted to `gripper_link`
+the project's measured scene facts); targets are expressed for the tool point and converted to `gripper_link`
 targets here.
 
 The problem is the one a mink `FrameTask` per gripper link + weak `PostureTask` + `ConfigurationLimit` QP poses
