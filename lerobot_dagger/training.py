@@ -34,6 +34,8 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
+import functools
+import importlib
 import json
 import logging
 import math
@@ -592,6 +594,20 @@ def _resolve_checkpoint(path: str | Path) -> Path:
 # --------------------------------------------------------------------------------------------------------------
 # The Python entry point
 # --------------------------------------------------------------------------------------------------------------
+@functools.cache
+def video_backend() -> str:
+    """"torchcodec" where it loads, else "pyav"; decided once per process.
+
+    LeRobot's own default (`get_safe_default_video_backend`) decides the same but logs torchcodec's whole
+    multi-line load error every time a dataset config or dataset is built, i.e. every round.
+    """
+    try:
+        importlib.import_module("torchcodec")
+        return "torchcodec"
+    except (ImportError, OSError, RuntimeError):
+        return "pyav"
+
+
 def make_train_config(
     dataset_root: Path,
     *,
@@ -616,7 +632,7 @@ def make_train_config(
     from lerobot.configs.train import TrainPipelineConfig
 
     return TrainPipelineConfig(
-        dataset=DatasetConfig(repo_id=repo_id, root=str(dataset_root), episodes=episodes),
+        dataset=DatasetConfig(repo_id=repo_id, root=str(dataset_root), episodes=episodes, video_backend=video_backend()),
         policy=policy,
         output_dir=Path(output_dir),
         job_name=job_name,
