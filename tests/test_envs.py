@@ -40,7 +40,8 @@ def test_check_env(task):
 
 @pytest.mark.parametrize("task", TASKS)
 def test_parity_with_gym_aloha(task):
-    """Same initial state, same actions → qpos within 1e-6 of gym-aloha over 100 steps; same reward stages."""
+    """Same initial state, same actions → qpos within 1e-6 of gym-aloha over 100 steps (in fact bit-identical);
+    same reward stages."""
     from gym_aloha.env import AlohaEnv as GymAlohaEnv
 
     ref = GymAlohaEnv(task=task, obs_type="pixels_agent_pos")
@@ -57,6 +58,8 @@ def test_parity_with_gym_aloha(task):
         obs, reward, *_ = ours.step(action.astype(np.float32))
         err = np.abs(ours.data.qpos - ref._env.physics.data.qpos).max()
         assert err < 1e-6, f"step {t}: qpos differs from gym-aloha by {err}"
+        # Same arithmetic as dm_control's stepping (and the gripper mapping in float32): bit-identical in fact.
+        np.testing.assert_array_equal(ours.data.qpos, ref._env.physics.data.qpos)
         assert reward == ref_reward, f"step {t}: reward stage {reward} vs gym-aloha {ref_reward}"
 
 

@@ -207,8 +207,11 @@ class AlohaEnv(gym.Env):
         return self._observation(), self._info()
 
     def step(self, action):
+        # The gripper mapping runs in the action's own precision, as gym-aloha's does (a float32 action gives
+        # float32 finger targets there): with float64 arithmetic here, contacts would amplify the 1e-9 difference.
+        dtype = np.float32 if np.asarray(action).dtype == np.float32 else np.float64
         action = self._validate_action(action)
-        self.data.ctrl[:] = action_to_ctrl(action)
+        self.data.ctrl[:] = action_to_ctrl(action.astype(dtype))
         # dm_control's legacy stepping (what gym-aloha runs): the data is kept "step1-fresh" (positions,
         # contacts and velocities up to date for the current qpos), so the first substep only needs mj_step2 and
         # a final mj_step1 refreshes contacts/sites for the reward and the observation.
