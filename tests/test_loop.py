@@ -283,3 +283,16 @@ def test_unstable_simulation_ends_the_episode_not_the_run(tmp_path, monkeypatch)
     assert result.unstable and not result.success
     assert 0 < result.length < 200 and len(result.frames) == result.length
     assert make_strategy(BCConfig(), 0)  # the module stays usable afterwards
+
+
+def test_stock_lerobot_eval_runs_our_env_and_checkpoints(tiny_run, tmp_path):
+    """`lerobot-eval --env.type=aloha_dagger --env.discover_packages_path=lerobot_dagger.envs` on a loop checkpoint."""
+    ckpt = json.loads((tiny_run / "progress.json").read_text())["checkpoints"]["1"]
+    cmd = [str(Path(sys.executable).with_name("lerobot-eval")), f"--policy.path={ckpt}", "--policy.device=cpu",
+           "--env.type=aloha_dagger", "--env.task=TransferCube-v0", "--env.obs_type=state", "--env.episode_length=10",
+           "--env.discover_packages_path=lerobot_dagger.envs", "--eval.n_episodes=1", "--eval.batch_size=1",
+           f"--output_dir={tmp_path / 'eval'}"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=os.environ | {"MUJOCO_GL": "egl"})
+    assert out.returncode == 0, out.stderr[-3000:]
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1

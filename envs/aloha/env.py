@@ -42,6 +42,9 @@ GRIPPER_INDICES = (6, 13)
 # Which physics quantities a snapshot holds: everything that determines the next step (incl. solver warm start).
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 OUT_OF_RANGE_MODES = ("clip", "error")
+# Reset options: ours, plus the flag LeRobot's `lerobot_eval.rollout` passes to every env (a marker for its own
+# wrappers; nothing for the env to do).
+_RESET_OPTIONS = {"environment_state", "lerobot_new_rollout"}
 
 
 @dataclass(frozen=True)
@@ -188,9 +191,9 @@ class AlohaEnv(gym.Env):
         """
         super().reset(seed=seed)
         options = options or {}
-        unknown = set(options) - {"environment_state"}
+        unknown = set(options) - _RESET_OPTIONS
         if unknown:
-            raise ValueError(f"Unknown reset option(s) {sorted(unknown)}; accepted: ['environment_state']")
+            raise ValueError(f"Unknown reset option(s) {sorted(unknown)}; accepted: {sorted(_RESET_OPTIONS)}")
         if "environment_state" in options:
             env_state = self._validate_env_state(options["environment_state"])
         elif seed is not None:
