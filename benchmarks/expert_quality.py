@@ -12,8 +12,14 @@ What it measures, per task (real physics, no rendering, one process):
    previous one; gripper waypoints uniform in [0, 1]). Then the clean expert takes over for a full 400-step
    budget. A handed-over state counts as unrecoverable, decided from that state alone, when an object is off
    the table or out of both arms' reach (centre outside x ∈ [-0.3, 0.3], y ∈ [0.25, 0.75], or below the
-   table top) or the perturbation made the physics unstable; it counts as "already solved" when the task
-   was already successful at hand-over. Recovery success is over the recoverable, unsolved states.
+   table top), the perturbation made the physics unstable, or it drove the physics into a state no rigid
+   robot can be in: an arm link sunk more than half-way (TABLE_SINK m) into the 3 cm table slab (MuJoCo's
+   soft contacts let full-force position targets push wrists and fingers into and through the slab; past
+   its middle the contact pushes the link on through rather than back out, and an arm hooked through the
+   table has no physical way out), or a finger slide more than SLIDE_VIOLATION m outside its joint range
+   (a finger pinned in the table, the joint limit violated). It counts as "already solved" when the task
+   was already successful at hand-over. Recovery success is over the recoverable, unsolved states; the
+   expert's success from the physically impossible states is printed separately for reference.
 3. Label cost: wall time of every `expert.act(state)` call of part 1 (p50 / p95, ms).
 4. Action space: every expert action of parts 1 and 2 is checked against `env.unwrapped.action_space`.
 
@@ -26,6 +32,7 @@ from __future__ import annotations
 import argparse
 import time
 
+import mujoco
 import numpy as np
 from tqdm import tqdm
 
@@ -39,6 +46,10 @@ NOISE_STD = 0.25
 RANDOM_TARGET_FRACTION = 0.3
 RANDOM_TARGET_PERIOD = 25
 PERTURB_STEPS = (50, 150)
+#: Depth (m) of table penetration by an arm link (half the slab), and of a finger-slide joint-limit
+#: violation, beyond which a handed-over state is physically impossible (see the module docstring).
+TABLE_SINK = 0.015
+SLIDE_VIOLATION = 0.01
 
 
 def start_action() -> np.ndarray:
@@ -76,8 +87,26 @@ def objects_reachable(qpos: np.ndarray, n_objects: int) -> bool:
     return True
 
 
+def physically_impossible(model, data) -> bool:
+    """Whether an arm link is sunk deeper than TABLE_SINK into the table, or a finger slide is further than
+    SLIDE_VIOLATION outside its joint range (see the module docstring)."""
+    table = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "table")
+    for i in range(data.ncon):
+        c = data.contact[i]
+        if table in (c.geom1, c.geom2) and c.dist < -TABLE_SINK:
+            other = c.geom2 if c.geom1 == table else c.geom1
+            if mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, model.geom_bodyid[other]).startswith("vx300s"):
+                return True
+    for slide in (6, 7, 14, 15):  # finger slide qpos = joint index (the arm joints come first)
+        lo, hi = model.jnt_range[slide]
+        if not lo - SLIDE_VIOLATION <= data.qpos[slide] <= hi + SLIDE_VIOLATION:
+            return True
+    return False
+
+
 def perturb(env, expert, seed: int) -> tuple[str, int]:
-    """Run the perturbing policy; returns (outcome, steps), outcome in {'ok', 'solved', 'unrecoverable'}."""
+    """Run the perturbing policy; returns (outcome, steps), outcome in {'ok', 'solved', 'unstable',
+    'out_of_reach', 'impossible'} (the last three: unrecoverable)."""
     u = env.unwrapped
     rng = np.random.default_rng(seed)
     steps = int(rng.integers(PERTURB_STEPS[0], PERTURB_STEPS[1] + 1))
@@ -98,10 +127,12 @@ def perturb(env, expert, seed: int) -> tuple[str, int]:
                 action = previous + ramp * (target - previous)
             _, _, _, _, info = env.step(np.clip(action, low, high))
     except RuntimeError:  # unstable physics (the env raises on bad qacc)
-        return "unrecoverable", steps
+        return "unstable", steps
     n_objects = 1 if u.task.name == "transfer_cube" else 2
     if not objects_reachable(u.data.qpos, n_objects):
-        return "unrecoverable", steps
+        return "out_of_reach", steps
+    if physically_impossible(u.model, u.data):
+        return "impossible", steps
     if info["is_success"]:
         return "solved", steps
     return "ok", steps
@@ -128,8 +159,8 @@ def main() -> None:
             ok, out = run_expert(env, expert, EPISODE_LENGTH, times)
             reset_ok.append(ok)
             outside += out
-        outcomes = {"ok": 0, "solved": 0, "unrecoverable": 0}
-        recovered = 0
+        outcomes = {"ok": 0, "solved": 0, "unstable": 0, "out_of_reach": 0, "impossible": 0}
+        recovered = impossible_recovered = 0
         failed_recovery = []
         for s in tqdm(seeds, desc=f"{task}: recovery", leave=False):
             env.reset(seed=s)
@@ -141,19 +172,27 @@ def main() -> None:
                 outside += out
                 if not ok:
                     failed_recovery.append(s)
+            elif outcome == "impossible":  # not counted, but reported: how the expert fares there anyway
+                ok, out = run_expert(env, expert, EPISODE_LENGTH)
+                impossible_recovered += ok
+                outside += out
         env.close()
 
         n = len(seeds)
         ms = 1000 * np.asarray(times)
         failed_reset = [s for s, ok in zip(seeds, reset_ok, strict=True) if not ok]
         rec_n = outcomes["ok"]
+        unrecoverable = outcomes["unstable"] + outcomes["out_of_reach"] + outcomes["impossible"]
         print(f"== {task} ({n} seeds from {args.seed0})")
         print(f"  success from reset:   {sum(reset_ok)}/{n} = {100 * np.mean(reset_ok):.1f}%  failed seeds: {failed_reset}")
         print(
             f"  recovery:             {recovered}/{rec_n} = {100 * recovered / max(rec_n, 1):.1f}% of recoverable states; "
-            f"unrecoverable {outcomes['unrecoverable']}/{n} = {100 * outcomes['unrecoverable'] / n:.1f}%, "
+            f"unrecoverable {unrecoverable}/{n} = {100 * unrecoverable / n:.1f}% (unstable {outcomes['unstable']}, "
+            f"object out of reach {outcomes['out_of_reach']}, arm in the table / finger off its range "
+            f"{outcomes['impossible']}), "
             f"already solved {outcomes['solved']}/{n}; failed seeds: {failed_recovery}"
         )
+        print(f"  (from the arm-in-the-table / finger-off-range states anyway: {impossible_recovered}/{outcomes['impossible']})")
         print(f"  label cost (act):     p50 {np.percentile(ms, 50):.3f} ms, p95 {np.percentile(ms, 95):.3f} ms over {len(ms)} calls")
         print(f"  actions outside action_space: {outside}")
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -220,3 +221,20 @@ def test_bad_input_raises_clearly():
         with pytest.raises(ValueError):
             make_expert("insertion", **bad)
     cube.close(), ins.close()
+
+
+def test_stalled_ik_goes_home_and_recovers():
+    """An arm whose wrist angle is pinned at the IK bound far from its target (a posture a bad policy left: the
+    IK rolls the wrist instead of un-pitching it, creeping for hundreds of steps) goes HOME, then picks."""
+    env = make_env("transfer_cube")
+    expert = make_expert("transfer_cube")
+    u = env.unwrapped
+    env.reset(seed=0)
+    # Right arm: waist, shoulder, elbow near the start pose, wrist angle at its IK bound (-1.8675 + 0.15).
+    u.data.qpos[8:14] = [-0.02, -0.89, 1.27, 0.07, -1.70, -0.26]
+    mujoco.mj_forward(u.model, u.data)
+    state = u.get_state()
+    assert expert.phase(state).right is ArmPhase.HOME
+    success, steps, _ = _run(env, expert)
+    assert success, "no recovery from a wrist pinned at its IK bound"
+    env.close()

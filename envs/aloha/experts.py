@@ -58,8 +58,16 @@ HOME_FOREARM_ROLL = 1.6
 HOME_WRIST_ROTATE = 2.8
 HOME_LIMIT_MARGIN = 0.05
 HOME_IK_MARGIN = 0.1
-#: Joint-space step (rad per 50 Hz step) back to the start pose.
+#: An arm with a joint within HOME_PINNED rad of its IK bound while its tool is more than HOME_FAR m from the
+#: task's target also goes HOME: the IK has stalled against its bounds (e.g. an arm wound round backwards,
+#: shoulder and wrist at their bounds, creeping at millimetres per step).
+HOME_PINNED = 0.02
+HOME_FAR = 0.1
+#: Joint-space step (rad per 50 Hz step) back to the start pose: HOME_STEP, or for joints whose friction
+#: outweighs their position gain more (the wrist joints: frictionloss / kp = 0.6-3 rad) that ratio, up to
+#: HOME_STEP_MAX (a 0.15 rad command error leaves a wrist angle jammed at its bound).
 HOME_STEP = 0.15
+HOME_STEP_MAX = 0.6
 #: A HOME move, once started, continues (Markov: read from the joint velocity) while the arm moves towards the
 #: start pose faster than HOME_MOMENTUM rad/s, with cos > HOME_ALIGN between velocity and the way home, and is
 #: still more than HOME_DONE rad (joint-space norm) from it; so a stalled IK posture is left for the start pose
@@ -227,13 +235,15 @@ class Expert:
         self.model = load_model(self.task_name)
         self.data = mujoco.MjData(self.model)
         self._home_bounds = self._home_joint_bounds()
-        ik_bounds = self._home_bounds + np.array([HOME_IK_MARGIN, -HOME_IK_MARGIN])
-        self.ik = BimanualIK(self.model, self.IK_SETTINGS, joint_bounds=ik_bounds)
+        self._ik_bounds = self._home_bounds + np.array([HOME_IK_MARGIN, -HOME_IK_MARGIN])
+        self.ik = BimanualIK(self.model, self.IK_SETTINGS, joint_bounds=self._ik_bounds)
         self._state_size = mujoco.mj_stateSize(self.model, _STATE_SPEC)
         # The arm joints precede the objects' free joints, so their dof indices equal their qpos indices.
         self._arm_dof = {arm: np.array([self.model.jnt_dofadr[j] for j in ARM_QPOS[arm]]) for arm in ARMS}
         # Position actuator gains of the 6 arm joints (biasprm[1] = -kp), for gravity feed-forward.
         self._kp = {"left": self.model.actuator_gainprm[0:6, 0].copy(), "right": self.model.actuator_gainprm[8:14, 0].copy()}
+        friction = self.model.dof_frictionloss[self._arm_dof["left"]]
+        self._home_step = np.clip(friction / self._kp["left"], HOME_STEP, HOME_STEP_MAX)
         self._finger_geoms = {
             arm: tuple(
                 mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"vx300s_{arm}/10_{side}_gripper_finger")
@@ -421,6 +431,14 @@ class Expert:
         speed = float(v @ way) / dist
         return speed > HOME_MOMENTUM and speed > HOME_ALIGN * vnorm
 
+    def _ik_stalled(self, arm: str, tool_pos: np.ndarray, target: np.ndarray) -> bool:
+        """Whether `arm` has a joint pinned at its IK bound while its tool is far from `target` (HOME_PINNED)."""
+        if float(np.linalg.norm(target - tool_pos)) < HOME_FAR:
+            return False
+        qa = self.data.qpos[ARM_QPOS[arm]]
+        lo, hi = self._ik_bounds[:, 0], self._ik_bounds[:, 1]
+        return bool(np.any((qa < lo + HOME_PINNED) | (qa > hi - HOME_PINNED)))
+
     def _plans(self, r: dict) -> dict[str, _Plan]:
         """The task's plans, with HOME overriding an arm whose joints are far out of the task's postures."""
         plans = self._plan(r)
@@ -430,13 +448,14 @@ class Expert:
                 # Fingers on the table on the way somewhere else (e.g. left there by a bad policy): the IK's
                 # first-order step can press them on; lift straight up first.
                 plans[arm] = _Plan(plan.phase, tool["pos"] + np.array([0.0, 0.0, 0.03]), tool["rot"], plan.gripper)
-            if self._needs_home(arm):
+            if self._needs_home(arm) or self._ik_stalled(arm, tool["pos"], plans[arm].pos):
                 qa = self.data.qpos[ARM_QPOS[arm]]
                 way = START_ARM_POSE[ARM_QPOS[arm]] - qa
-                # Each joint steps by up to HOME_STEP: a full step per joint (rather than one straight joint-space
-                # line) keeps every joint's command error large enough to break its friction (a folded elbow at
-                # its limit stays jammed otherwise).
-                step = np.clip(way, -HOME_STEP * self.skill, HOME_STEP * self.skill)
+                # Each joint steps by up to its HOME step: a full step per joint (rather than one straight
+                # joint-space line) keeps every joint's command error large enough to break its friction (a
+                # folded elbow at its limit stays jammed otherwise).
+                limit = self._home_step * self.skill
+                step = np.clip(way, -limit, limit)
                 # The gripper does what the task phase says: an arm holding its object keeps it on the way home.
                 plans[arm] = _Plan(ArmPhase.HOME, r[arm]["pos"], r[arm]["rot"], plans[arm].gripper, joints=qa + step)
         return plans
