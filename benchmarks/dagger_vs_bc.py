@@ -1,13 +1,14 @@
 """DAgger family vs behaviour cloning per expert label, on one preset, side by side.
 
-Runs `lerobot-dagger run` once per strategy with the same preset, seeds, policy and training budget (round 0 is
+Runs `lerobot-dagger run` once per strategy with the same preset, seeds, policy and training budget (a strategy
+other than the preset's own gets its config class's defaults, e.g. `dagger`: constant β = 0.5; round 0 is
 the same expert demonstrations for every strategy; `bc` then records more demonstrations per round, the others
 collect corrections), then prints per round: cumulative expert labels and held-out success with its Wilson 95%
 interval, and writes one comparison plot.
 
 Usage:
     python benchmarks/dagger_vs_bc.py --config_path configs/transfer_cube_cpu.yaml \
-        --strategies bc hg_dagger dagger --out outputs/compare [--rounds 2 --steps 1000 ...]
+        --strategies bc hg_dagger dagger --out outputs/compare [--threads 1] [--overrides --rounds=2 ...]
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import json
 from pathlib import Path
 
 from lerobot_dagger.loop import load_config, run
+from lerobot_dagger.strategies import StrategyConfig
 
 
 def main() -> None:
@@ -25,12 +27,19 @@ def main() -> None:
     parser.add_argument("--strategies", nargs="+", default=["bc", "hg_dagger", "dagger"])
     parser.add_argument("--out", type=Path, default=Path("outputs/compare"))
     parser.add_argument("--overrides", nargs="*", default=[], help="extra draccus overrides, e.g. --rounds=2")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest on a shared 2-core machine)")
     args = parser.parse_args()
+
+    import torch
+
+    torch.set_num_threads(args.threads)
 
     metrics = []
     for strategy in args.strategies:
         out = args.out / strategy
-        cfg = load_config(args.config_path, [f"--strategy.type={strategy}", f"--output_dir={out}", *args.overrides])
+        cfg = load_config(args.config_path, [f"--output_dir={out}", *args.overrides])
+        if cfg.strategy.type != strategy:  # the preset's strategy fields belong to its own type: start from defaults
+            cfg.strategy = StrategyConfig.get_choice_class(strategy)()
         cfg.resume = out.exists()
         run(cfg)
         metrics.append(out / "metrics.jsonl")
@@ -38,7 +47,8 @@ def main() -> None:
     from lerobot_dagger.plots import plot_runs
 
     png = plot_runs(metrics, args.out / "dagger_vs_bc.png", title=f"{args.config_path.name}: success vs expert labels")
-    print(f"preset {args.config_path} overrides {args.overrides}; eval on held-out seeds, Wilson 95% intervals")
+    print(f"preset {args.config_path} overrides {args.overrides} torch threads {args.threads}; "
+          f"eval on held-out seeds, Wilson 95% intervals")
     print(f"{'strategy':<12}{'round':>6}{'labels':>10}{'success':>10}{'95% CI':>16}")
     for path in metrics:
         for line in path.read_text().splitlines():

@@ -1,8 +1,15 @@
 # Transfer cube, state observations, a small ACT on CPU (2 cores): 4 rounds of HG-DAgger after 20 demos.
-# BC tuning (issue 5, 50 demos, 40 held-out seeds, 2 shared cores, 1 torch thread): lr 1e-3 / batch 32 / chunk 20 / 10
-# action steps gave 15/40 (37.5%, Wilson [24%, 53%]) after 3000 steps from scratch; 2000 steps here keep 5 trainings
-# within the hour, but measured from scratch they gave only 6/40 (15%, [7%, 29%]); warm starts add 2000 per round.
-# Temporal ensembling (0.01) was worse (3/40 on a 1500-step model); 60% was not reached.
+# BC tuning (issue 5; `benchmarks/bc_baseline.py`, 50 demos, 40 held-out seeds, 1 torch thread, machine shared):
+#   ACT's default normalization_mapping has no "ENV" entry, so `observation.environment_state` (object poses in
+#   metres, std ~5 cm) reaches the network unnormalized next to unit-variance joints; mapping ENV to MEAN_STD
+#   took a VAE-less ACT from 5/40 (8000 steps) to 10/40 (5000 steps). With the CVAE (as here): 15/40 = 37.5%
+#   (Wilson [24%, 53%]) after 3000 steps at lr 1e-3 / batch 32 / chunk 20 / 10 action steps, with or without it.
+#   Worse, measured on the same demos: chunk 50 / 25 steps 3/40; re-planning every step (n_action_steps 1) 1/40,
+#   with temporal ensembling 0.01 1/40 and -0.05 2/40; 5 action steps 7/40; 20 steps 2/40 (no CVAE).
+#   The policy's typical failure: it stops a few hundredths of a radian short of where the expert closes a
+#   gripper (the joints' friction dead band holds it there) and never closes; open-loop chunks carry it through.
+#   60% was not reached.
+# Rounds 1..4 warm-start from the previous round and fine-tune 1500 steps on the aggregate.
 output_dir: outputs/transfer_cube_cpu
 task: transfer_cube
 obs_type: state
@@ -23,6 +30,11 @@ policy:
   chunk_size: 20
   n_action_steps: 10
   optimizer_lr: 0.001
+  normalization_mapping:
+    VISUAL: MEAN_STD
+    STATE: MEAN_STD
+    ENV: MEAN_STD
+    ACTION: MEAN_STD
   pretrained_backbone_weights: null
   push_to_hub: false
   device: cpu
@@ -34,9 +46,10 @@ strategy:
   release_window: 5
   min_takeover_steps: 10
 train:
-  steps: 2000
+  steps: 3000
   batch_size: 32
   warm_start: true
+  warm_start_steps: 1500
   log_freq: 200
   view:
     mode: weighted

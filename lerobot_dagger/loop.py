@@ -74,6 +74,9 @@ class TrainSettings:
     view: TrainingViewConfig = field(default_factory=TrainingViewConfig)
     # Start round r from round r-1's weights (False: from scratch every round).
     warm_start: bool = True
+    # Steps of a warm-started round (fine-tuning on the aggregate); None = `steps`. Round 0, and every round
+    # when `warm_start` is False, trains `steps` from scratch.
+    warm_start_steps: int | None = None
     num_workers: int = 0
     log_freq: int = 200
 
@@ -119,6 +122,8 @@ class RunConfig(SceneConfig):
             raise ConfigError(f"at most {MAX_EPISODES_PER_ROUND} episodes per round")
         if self.train.steps < 1 or self.train.batch_size < 1:
             raise ConfigError(f"train.steps and train.batch_size must be >= 1, got {self.train.steps}, {self.train.batch_size}")
+        if self.train.warm_start_steps is not None and self.train.warm_start_steps < 1:
+            raise ConfigError(f"train.warm_start_steps must be None or >= 1, got {self.train.warm_start_steps}")
         self.strategy.validate()
 
     def features(self, use_videos: bool | None = None) -> dict[str, dict]:
@@ -275,10 +280,11 @@ def run(cfg: RunConfig) -> Path:
         if train_dir.exists():  # a kill during training: retrain the round from its start (deterministic)
             shutil.rmtree(train_dir)
         init = checkpoint if (cfg.train.warm_start and checkpoint) else None
+        steps = cfg.train.steps if init is None or cfg.train.warm_start_steps is None else cfg.train.warm_start_steps
         t0 = time.perf_counter()
         result = train_policy(
             dataset_root, repo_id=f"local/{out.name}", policy=cfg.policy, output_dir=train_dir,
-            steps=cfg.train.steps, batch_size=cfg.train.batch_size, rounds=list(range(r + 1)), view=cfg.train.view,
+            steps=steps, batch_size=cfg.train.batch_size, rounds=list(range(r + 1)), view=cfg.train.view,
             init_from=init, seed=cfg.seed, num_workers=cfg.train.num_workers, log_freq=cfg.train.log_freq,
         )
         train_seconds = time.perf_counter() - t0

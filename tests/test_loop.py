@@ -37,7 +37,7 @@ def tiny_act() -> ACTConfig:
 def tiny_config(out: Path, **overrides) -> RunConfig:
     base = dict(
         output_dir=out, episode_length=20, initial_demos=2, rounds=1, episodes_per_round=2, eval_episodes=2,
-        policy=tiny_act(), strategy=DAggerConfig(beta=0.5), train=TrainSettings(steps=4, batch_size=4, log_freq=2),
+        policy=tiny_act(), strategy=DAggerConfig(beta=0.5), train=TrainSettings(steps=4, warm_start_steps=3, batch_size=4, log_freq=2),
     )
     return RunConfig(**(base | overrides))
 
@@ -81,8 +81,10 @@ def test_tiny_run_layout_counts_and_labels(tiny_run):
     assert metrics[1]["cumulative_expert_labels"] == int(table.n_expert_labels.sum()) == 80
     for m in metrics:
         assert 0.0 <= m["success_ci_low"] <= m["success_rate"] <= m["success_ci_high"] <= 1.0
-        assert m["n_eval_episodes"] == 2 and m["train_steps"] == 4 and m["train_seconds"] > 0
+        assert m["n_eval_episodes"] == 2 and m["train_seconds"] > 0
         assert (Path(m["checkpoint"]) / "model.safetensors").is_file()
+    # Round 0 trains `steps` from scratch; the warm-started round fine-tunes `warm_start_steps`.
+    assert [m["train_steps"] for m in metrics] == [4, 3]
     assert (out / "success_vs_labels.png").stat().st_size > 0
     assert load_config(out / "config.json").strategy.beta == 0.5
 
@@ -189,6 +191,8 @@ def test_bad_config_values():
         tiny_config(None).validate()
     with pytest.raises(ConfigError, match="initial_demos must be >= 1"):
         tiny_config(Path("/tmp/never"), initial_demos=0).validate()
+    with pytest.raises(ConfigError, match="train.warm_start_steps must be None or >= 1, got 0"):
+        tiny_config(Path("/tmp/never"), train=TrainSettings(warm_start_steps=0)).validate()
     bad = subprocess.run([sys.executable, "-m", "lerobot_dagger.cli", "run", "--output_dir=/tmp/x", "--strategy.type=dagr"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "dagr" in bad.stderr
