@@ -21,6 +21,12 @@ policy:
   chunk_size: 20
   n_action_steps: 10
   optimizer_lr: 0.001
+  # ACT's default mapping has no ENV entry: object poses (m) would reach the network unnormalized.
+  normalization_mapping:
+    VISUAL: MEAN_STD
+    STATE: MEAN_STD
+    ENV: MEAN_STD
+    ACTION: MEAN_STD
   pretrained_backbone_weights: null
   push_to_hub: false
   device: cpu

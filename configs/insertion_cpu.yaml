@@ -1,4 +1,5 @@
 # Insertion, state observations, a small ACT on CPU (2 cores): 4 rounds of HG-DAgger after 20 demos.
+# Same policy and training budget as transfer_cube_cpu.yaml (tuned there; insertion's BC was not measured).
 output_dir: outputs/insertion_cpu
 task: insertion
 obs_type: state
@@ -19,6 +20,12 @@ policy:
   chunk_size: 20
   n_action_steps: 10
   optimizer_lr: 0.001
+  # ACT's default mapping has no ENV entry: object poses (m) would reach the network unnormalized.
+  normalization_mapping:
+    VISUAL: MEAN_STD
+    STATE: MEAN_STD
+    ENV: MEAN_STD
+    ACTION: MEAN_STD
   pretrained_backbone_weights: null
   push_to_hub: false
   device: cpu
@@ -30,9 +37,10 @@ strategy:
   release_window: 5
   min_takeover_steps: 10
 train:
-  steps: 2000
+  steps: 3000
   batch_size: 32
   warm_start: true
+  warm_start_steps: 1500
   log_freq: 200
   view:
     mode: weighted
