@@ -13,6 +13,7 @@ import pytest
 
 from lerobot_dagger.envs import EPISODE_LENGTH, make_env
 from lerobot_dagger.envs.aloha.experts import ArmPhase, ExpertPhase, make_expert
+from lerobot_dagger.envs.aloha.tasks import START_ARM_POSE
 
 TASKS = ("transfer_cube", "insertion")
 #: Index of each task's dropping arm's gripper in the 14-D action (right arm in both tasks).
@@ -237,4 +238,34 @@ def test_stalled_ik_goes_home_and_recovers():
     assert expert.phase(state).right is ArmPhase.HOME
     success, steps, _ = _run(env, expert)
     assert success, "no recovery from a wrist pinned at its IK bound"
+    env.close()
+
+
+def _random_joint_targets(env, seed, fraction=0.3, period=25):
+    """A bad policy, exactly as benchmarks/expert_quality.py's odd seeds: 50-150 steps of smooth random joint
+    waypoints near the start pose."""
+    u = env.unwrapped
+    rng = np.random.default_rng(seed)
+    steps = int(rng.integers(50, 151))
+    low, high = u.action_space.low.astype(np.float64), u.action_space.high.astype(np.float64)
+    center = np.concatenate([START_ARM_POSE[0:6], [0.1], START_ARM_POSE[8:14], [0.1]])
+    half = fraction * (high - low) / 2
+    previous = target = center
+    for t in range(steps):
+        if t % period == 0:
+            previous, target = target, center + rng.uniform(-half, half)
+            target[[6, 13]] = rng.uniform(0.0, 1.0, size=2)
+        ramp = 0.5 - 0.5 * np.cos(np.pi * (t % period + 1) / period)
+        env.step(np.clip(previous + ramp * (target - previous), low, high))
+
+
+def test_insertion_recovers_after_random_joint_targets():
+    """After the benchmark's seed-15 bad policy the peg is re-picked and swings in the fingertip grip; the damped
+    alignment (ALIGN_GAIN) still inserts it (the undamped one chased the swing until the peg fell, 4 times)."""
+    env = make_env("insertion")
+    expert = make_expert("insertion")
+    env.reset(seed=15)
+    _random_joint_targets(env, seed=15)
+    success, _, _ = _run(env, expert)
+    assert success, "no insertion after the random-target perturbation"
     env.close()

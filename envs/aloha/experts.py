@@ -630,6 +630,11 @@ class InsertionExpert(Expert):
     ALIGN_TOL = 0.004
     #: Lateral error (m) within which a peg already moving in keeps going (clearance in the socket: 8 mm).
     CONTINUE_TOL = 0.0065
+    #: Fraction of the peg's remaining misalignment the gripper's orientation target corrects per step. The
+    #: fingertip grip lets the peg swing a little about the fingers; correcting all of it at once (1.0) chased
+    #: that swing, which grew until the peg slipped out (measured: 16 of 18 insertion recovery failures over
+    #: 200 seeds, peg re-picked and dropped again on the way in); 0.3 damps it (15 of those 18 then succeed).
+    ALIGN_GAIN = 0.3
     #: Grasp points along each object's axis (m) from its centre, towards the arm holding it, and heights.
     GRASP_ALONG = 0.02
     GRASP_DZ = 0.012
@@ -712,7 +717,8 @@ class InsertionExpert(Expert):
         return {"left": l_plan, "right": self._insert(r, right)}
 
     def _insert(self, r, right) -> _Plan:
-        """Align the held peg with the socket's axis, then push it in along that axis (rigid grasp assumed)."""
+        """Align the held peg with the socket's axis (a damped correction, see ALIGN_GAIN), then push it in along
+        that axis (rigid grasp assumed)."""
         peg, socket = r["peg_pos"], r["socket_pos"]
         s_axis = self._axis_towards(r["socket_rot"], peg - socket)  # socket axis, pointing out towards the peg
         p_axis = self._axis_towards(r["peg_rot"], -s_axis)  # peg axis, pointing into the socket
@@ -721,6 +727,7 @@ class InsertionExpert(Expert):
         c = float(p_axis @ -s_axis)
         vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
         align = np.eye(3) + vx + vx @ vx / (1.0 + c) if c > -0.999 else np.eye(3)
+        align = so3_exp(self.ALIGN_GAIN * so3_log(align))
         rel = peg - socket
         along = float(rel @ s_axis)
         lateral = float(np.linalg.norm(rel - along * s_axis))
