@@ -24,6 +24,7 @@ labels (a DAgger dataset should store those), except that `skill` also slows the
 from __future__ import annotations
 
 import enum
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -123,6 +124,12 @@ def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + vx + vx @ vx / (1.0 + c)
 
 
+def _norm(v: np.ndarray) -> float:
+    """Euclidean norm of a 1-D vector: the same float as np.linalg.norm, without its per-call overhead (~3 us,
+    a few dozen calls per label)."""
+    return math.sqrt(float(v @ v))
+
+
 def _wrap(a: float, period: float) -> float:
     """Wrap angle `a` into [-period/2, period/2)."""
     return (a + period / 2) % period - period / 2
@@ -140,11 +147,11 @@ def _limit_pose(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Move from the current tool pose towards the target by at most (max_pos m, max_rot rad)."""
     delta = pos - cur_pos
-    dist = float(np.linalg.norm(delta))
+    dist = _norm(delta)
     if dist > max_pos:
         pos = cur_pos + delta * (max_pos / dist)
     err = so3_log(cur_rot.T @ rot)
-    ang = float(np.linalg.norm(err))
+    ang = _norm(err)
     if ang > max_rot:
         rot = cur_rot @ so3_exp(err * (max_rot / ang))
     return pos, rot
@@ -423,17 +430,17 @@ class Expert:
         if np.any((qa < lo) | (qa > hi)):
             return True
         way = START_ARM_POSE[ARM_QPOS[arm]] - qa
-        dist = float(np.linalg.norm(way))
+        dist = _norm(way)
         if dist < HOME_DONE:
             return False
         v = self.data.qvel[self._arm_dof[arm]]
-        vnorm = float(np.linalg.norm(v))
+        vnorm = _norm(v)
         speed = float(v @ way) / dist
         return speed > HOME_MOMENTUM and speed > HOME_ALIGN * vnorm
 
     def _ik_stalled(self, arm: str, tool_pos: np.ndarray, target: np.ndarray) -> bool:
         """Whether `arm` has a joint pinned at its IK bound while its tool is far from `target` (HOME_PINNED)."""
-        if float(np.linalg.norm(target - tool_pos)) < HOME_FAR:
+        if _norm(target - tool_pos) < HOME_FAR:
             return False
         qa = self.data.qpos[ARM_QPOS[arm]]
         lo, hi = self._ik_bounds[:, 0], self._ik_bounds[:, 1]
@@ -473,13 +480,13 @@ class Expert:
         reach the hover pose, rising first when low so as not to sweep the object.
         """
         offset = tool["pos"] - grasp_pos
-        horizontal = float(np.linalg.norm(offset[:2]))
+        horizontal = _norm(offset[:2])
         if tool["grasp"]:
             return _Plan(ArmPhase.CLOSE, grasp_pos, rot, CLOSED)
         if tool["on_table"]:
             # Fingers stuck on the table (they cannot close there): lift straight up, open.
             return _Plan(ArmPhase.REACH, tool["pos"] + np.array([0.0, 0.0, 0.03]), rot, OPEN)
-        if np.linalg.norm(offset) < GRASP_TOL and tool["slide"] > grip_slide(width) - 0.004:
+        if _norm(offset) < GRASP_TOL and tool["slide"] > grip_slide(width) - 0.004:
             return _Plan(ArmPhase.CLOSE, grasp_pos, rot, CLOSED)
         hover_pos = grasp_pos + np.array([0.0, 0.0, hover])
         if horizontal < 0.01 and -0.005 < offset[2] < hover + 0.02 and tool["slide"] > SLIDE_OPEN:
@@ -569,7 +576,7 @@ class TransferCubeExpert(Expert):
 
         right_holds = self._holds(right, box, 0.04, r["box_on_table"])
         if right_holds:
-            if np.linalg.norm(box - self.MEET) > self.MEET_TOL:
+            if _norm(box - self.MEET) > self.MEET_TOL:
                 r_plan = self._shift_plan(ArmPhase.CARRY, right, box, self.MEET, self.PICK_ROT, CLOSED)
                 return {"left": left_wait, "right": r_plan}
             r_plan = self._shift_plan(ArmPhase.HOLD, right, box, self.MEET, self.PICK_ROT, CLOSED)
@@ -596,10 +603,10 @@ class TransferCubeExpert(Expert):
         leads the cube by the remaining lateral error (up to LEAD cm), and moving in is allowed from LATERAL_TOL.
         """
         offset = left["pos"] - box
-        lateral = float(np.linalg.norm(offset[1:]))
+        lateral = _norm(offset[1:])
         lead = np.zeros(3)
         lead[1:] = -offset[1:] * min(1.0, self.LEAD / max(lateral, 1e-9))
-        if left["grasp"] or (np.linalg.norm(offset) < GRASP_TOL and left["slide"] > grip_slide(0.04) - 0.004):
+        if left["grasp"] or (_norm(offset) < GRASP_TOL and left["slide"] > grip_slide(0.04) - 0.004):
             return _Plan(ArmPhase.CLOSE, box, self.LEFT_ROT, CLOSED)
         if lateral < self.LATERAL_TOL and -self.STANDOFF - 0.02 < offset[0] < 0.01 and left["slide"] > SLIDE_OPEN:
             return _Plan(ArmPhase.ENGAGE, box + lead, self.LEFT_ROT, OPEN)
@@ -687,7 +694,7 @@ class InsertionExpert(Expert):
         # ---- left arm: socket
         left_holds = self._holds(left, socket, 0.044, r["socket_on_table"])
         if left_holds:
-            near = np.linalg.norm(socket - self.SOCKET_GOAL) < 0.03
+            near = _norm(socket - self.SOCKET_GOAL) < 0.03
             phase = ArmPhase.HOLD if near else ArmPhase.CARRY
             # Keep the socket's axis level and along x, whatever it slipped to in the grip (a tilted socket
             # asks the peg arm for an orientation its friction-bound wrist reaches only slowly): rotate the
@@ -701,7 +708,7 @@ class InsertionExpert(Expert):
         else:
             l_plan = self._pick("left", left, socket, r["socket_rot"], towards_x=-1.0, width=0.044)
         # Present the peg only to a socket held still at its goal (aligning to a moving socket shakes the peg).
-        socket_ready = left_holds and not r["socket_on_table"] and np.linalg.norm(socket - self.SOCKET_GOAL) < 0.03
+        socket_ready = left_holds and not r["socket_on_table"] and _norm(socket - self.SOCKET_GOAL) < 0.03
 
         # ---- right arm: peg
         right_holds = self._holds(right, peg, 0.02, r["peg_on_table"])
@@ -730,8 +737,8 @@ class InsertionExpert(Expert):
         align = so3_exp(self.ALIGN_GAIN * so3_log(align))
         rel = peg - socket
         along = float(rel @ s_axis)
-        lateral = float(np.linalg.norm(rel - along * s_axis))
-        misaligned = float(np.linalg.norm(v))
+        lateral = _norm(rel - along * s_axis)
+        misaligned = _norm(v)
         in_line = lateral < self.ALIGN_TOL and misaligned < 0.05
         # Already moving in from the stand-off: keep going within the looser CONTINUE_TOL (the first step in
         # sags the tool a millimetre or two; falling back to APPROACH there made the arm chatter for good).

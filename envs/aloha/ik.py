@@ -151,8 +151,9 @@ class BimanualIK:
                     raise ValueError(f"joint_bounds must have shape (6, 2), got {bounds.shape}")
                 lo, hi = np.maximum(lo, bounds[:, 0]), np.minimum(hi, bounds[:, 1])
             self._bounds[arm] = (lo, hi)
-        self._jacp = np.zeros((3, model.nv))
-        self._jacr = np.zeros((3, model.nv))
+        # One (6, nv) buffer; mj_jacBody writes its position rows and rotation rows into the two halves.
+        self._jac = np.zeros((6, model.nv))
+        self._jacp, self._jacr = self._jac[:3], self._jac[3:]
         self._eye = np.eye(6)
         self._conv_pos2, self._conv_rot2 = settings.converged_pos**2, settings.converged_rot**2
 
@@ -196,7 +197,7 @@ class BimanualIK:
                 err[3:] = so3_log(rot_t @ d.xmat[body].reshape(3, 3).T)
                 small = small and err[:3] @ err[:3] < self._conv_pos2 and err[3:] @ err[3:] < self._conv_rot2
                 mujoco.mj_jacBody(m, d, self._jacp, self._jacr, body)
-                jac = np.vstack([self._jacp[:, idx], self._jacr[:, idx]])
+                jac = self._jac[:, idx]
                 jw = jac.T * self._task_w
                 hess = jw @ jac
                 hess.flat[::7] += self._posture_w + damping
