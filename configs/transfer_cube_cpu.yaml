@@ -3,9 +3,11 @@
 #   ACT's default normalization_mapping has no "ENV" entry, so `observation.environment_state` (object poses in
 #   metres, std ~5 cm) reaches the network unnormalized next to unit-variance joints; mapping ENV to MEAN_STD
 #   took a VAE-less ACT from 5/40 (8000 steps) to 10/40 (5000 steps). With the CVAE (as here): 15/40 = 37.5%
-#   (Wilson [24%, 53%]) after 3000 steps at lr 1e-3 / batch 32 / chunk 20 / 10 action steps, with or without it.
+#   (Wilson [24%, 53%]) after 3000 steps at lr 1e-3 / batch 32 / chunk 20 / 10 action steps, with or without it;
+#   7/40 with training seed 1 (the seed-to-seed spread is that large).
 #   Worse, measured on the same demos: chunk 50 / 25 steps 3/40; re-planning every step (n_action_steps 1) 1/40,
-#   with temporal ensembling 0.01 1/40 and -0.05 2/40; 5 action steps 7/40; 20 steps 2/40 (no CVAE).
+#   with temporal ensembling 0.01 1/40 and -0.05 2/40; 5 action steps 7/40; 20 steps 2/40 (no CVAE); no CVAE
+#   for 12000 steps 0/40 (lower loss, worse closed loop).
 #   The policy's typical failure: it stops a few hundredths of a radian short of where the expert closes a
 #   gripper (the joints' friction dead band holds it there) and never closes; open-loop chunks carry it through.
 #   60% was not reached.
