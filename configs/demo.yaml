@@ -39,6 +39,14 @@ train:
   steps: 600
   batch_size: 32
   warm_start: true
+  # Cosine decay from the policy's optimizer_lr (peak_lr = optimizer_lr) to decay_lr; warm-started rounds with
+  # fewer steps get the schedule scaled to their own length.
+  scheduler:
+    type: cosine_decay_with_warmup
+    num_warmup_steps: 20
+    num_decay_steps: 600
+    peak_lr: 0.001
+    decay_lr: 1.0e-05
   log_freq: 200
   view:
     mode: all

@@ -40,6 +40,14 @@ train:
   steps: 3000
   batch_size: 32
   warm_start: true
+  # Cosine decay from the policy's optimizer_lr (peak_lr = optimizer_lr) to decay_lr; warm-started rounds with
+  # fewer steps get the schedule scaled to their own length.
+  scheduler:
+    type: cosine_decay_with_warmup
+    num_warmup_steps: 100
+    num_decay_steps: 3000
+    peak_lr: 0.001
+    decay_lr: 1.0e-05
   warm_start_steps: 1500
   log_freq: 200
   view:

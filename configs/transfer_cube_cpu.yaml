@@ -11,6 +11,7 @@
 #   The policy's typical failure: it stops a few hundredths of a radian short of where the expert closes a
 #   gripper (the joints' friction dead band holds it there) and never closes; open-loop chunks carry it through.
 #   60% was not reached.
+#   A cosine LR decay (below) vs the constant LR: 12/40 and 17/40 vs 15/40 and 7/40 (training seeds 0 and 1).
 # Rounds 1..4 warm-start from the previous round and fine-tune 1500 steps on the aggregate.
 output_dir: outputs/transfer_cube_cpu
 task: transfer_cube
@@ -51,6 +52,14 @@ train:
   steps: 3000
   batch_size: 32
   warm_start: true
+  # Cosine decay from the policy's optimizer_lr (peak_lr = optimizer_lr) to decay_lr; warm-started rounds with
+  # fewer steps get the schedule scaled to their own length.
+  scheduler:
+    type: cosine_decay_with_warmup
+    num_warmup_steps: 100
+    num_decay_steps: 3000
+    peak_lr: 0.001
+    decay_lr: 1.0e-05
   warm_start_steps: 1500
   log_freq: 200
   view:

@@ -30,6 +30,7 @@ from pathlib import Path
 import draccus
 import lerobot.policies  # noqa: F401  (registers the `act`, `diffusion`, ... policy config types for draccus)
 from lerobot.configs.policies import PreTrainedConfig
+from lerobot.optim.schedulers import LRSchedulerConfig
 from tqdm import tqdm
 
 from lerobot_dagger import schema
@@ -77,6 +78,9 @@ class TrainSettings:
     # Steps of a warm-started round (fine-tuning on the aggregate); None = `steps`. Round 0, and every round
     # when `warm_start` is False, trains `steps` from scratch.
     warm_start_steps: int | None = None
+    # LR schedule instead of the policy's preset (ACT: constant LR), e.g. `type: cosine_decay_with_warmup`
+    # (LeRobot's config classes; a schedule shorter than its num_decay_steps is scaled to the round's steps).
+    scheduler: LRSchedulerConfig | None = None
     num_workers: int = 0
     log_freq: int = 200
 
@@ -286,6 +290,7 @@ def run(cfg: RunConfig) -> Path:
             dataset_root, repo_id=f"local/{out.name}", policy=cfg.policy, output_dir=train_dir,
             steps=steps, batch_size=cfg.train.batch_size, rounds=list(range(r + 1)), view=cfg.train.view,
             init_from=init, seed=cfg.seed, num_workers=cfg.train.num_workers, log_freq=cfg.train.log_freq,
+            scheduler=cfg.train.scheduler,
         )
         train_seconds = time.perf_counter() - t0
         checkpoint = str(result.checkpoint_dir)

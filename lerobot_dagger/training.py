@@ -51,6 +51,7 @@ import numpy as np
 import torch
 
 from lerobot.configs.policies import PreTrainedConfig
+from lerobot.optim.schedulers import LRSchedulerConfig
 
 from lerobot_dagger.errors import CheckpointNotFoundError, ConfigError, DatasetMismatchError, DatasetNotFoundError
 from lerobot_dagger.schema import DAGGER_ROUND, EXPERT_LABELED, INTERVENTION
@@ -622,16 +623,23 @@ def make_train_config(
     log_freq: int,
     save_freq: int,
     job_name: str | None = None,
+    scheduler: LRSchedulerConfig | None = None,
 ):
     """The `TrainPipelineConfig` `train_policy` hands to LeRobot: local root, no env eval, no Hub, no wandb.
 
     Exposed so that a stock `lerobot_train.train(cfg)` run (e.g. the speed benchmark's baseline) uses exactly
-    the same settings. `policy` is used as is (set `push_to_hub=False` on it yourself).
+    the same settings. `policy` is used as is (set `push_to_hub=False` on it yourself). `scheduler` (a LeRobot
+    `LRSchedulerConfig`) replaces the policy's scheduler preset (ACT has none: a constant LR) and keeps its
+    optimizer preset (`use_policy_training_preset=False` with `policy.get_optimizer_preset()`).
     """
     from lerobot.configs.default import DatasetConfig
     from lerobot.configs.train import TrainPipelineConfig
 
+    presets = {}
+    if scheduler is not None:
+        presets = dict(use_policy_training_preset=False, optimizer=policy.get_optimizer_preset(), scheduler=scheduler)
     return TrainPipelineConfig(
+        **presets,
         dataset=DatasetConfig(repo_id=repo_id, root=str(dataset_root), episodes=episodes, video_backend=video_backend()),
         policy=policy,
         output_dir=Path(output_dir),
@@ -662,6 +670,7 @@ def train_policy(
     num_workers: int = 0,
     log_freq: int = 100,
     save_freq: int = 0,
+    scheduler: LRSchedulerConfig | None = None,
 ) -> TrainResult:
     """Train `policy` on a local LeRobot dataset with LeRobot's own trainer and an intervention-aware view.
 
@@ -683,6 +692,8 @@ def train_policy(
         num_workers: DataLoader workers (0 is fastest on 2 cores with this view).
         log_freq: steps between LeRobot's log lines (loss, timings); the tqdm bar shows every step.
         save_freq: steps between intermediate checkpoints; <= 0 saves only the final one.
+        scheduler: a LeRobot `LRSchedulerConfig` (e.g. `CosineDecayWithWarmupSchedulerConfig`) used instead of the
+            policy's scheduler preset, with the policy's optimizer preset; None = the policy's presets.
 
     Returns:
         `TrainResult` with the final `pretrained_model` folder, steps, seconds and the training loss.
@@ -731,7 +742,7 @@ def train_policy(
     cfg = make_train_config(
         root, repo_id=repo_id, policy=policy, output_dir=output_dir, steps=steps, batch_size=batch_size,
         episodes=episodes, seed=seed, num_workers=num_workers, log_freq=log_freq, save_freq=save_freq,
-        job_name=f"dagger_{policy.type}_{view.mode}",
+        job_name=f"dagger_{policy.type}_{view.mode}", scheduler=scheduler,
     )
     logger.info(
         "Training %s on %s (rounds=%s, %s episodes), mode=%s, %d steps × batch %d → %s",
@@ -795,6 +806,10 @@ class TrainCLIConfig:
     num_workers: int = 0
     log_freq: int = 100
     save_freq: int = 0
+    #: LR schedule instead of the policy's preset (ACT: constant), e.g.
+    #: `--scheduler.type=cosine_decay_with_warmup --scheduler.num_warmup_steps=100 --scheduler.num_decay_steps=3000
+    #: --scheduler.peak_lr=1e-3 --scheduler.decay_lr=1e-5`; unset = the policy's presets.
+    scheduler: LRSchedulerConfig | None = None
 
 
 def _cli_main(cfg: TrainCLIConfig) -> TrainResult:
@@ -815,6 +830,7 @@ def _cli_main(cfg: TrainCLIConfig) -> TrainResult:
         num_workers=cfg.num_workers,
         log_freq=cfg.log_freq,
         save_freq=cfg.save_freq,
+        scheduler=cfg.scheduler,
     )
     print(json.dumps({k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(result).items() if k != "losses"}))
     return result

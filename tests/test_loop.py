@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.policies.act.configuration_act import ACTConfig
 
 from lerobot_dagger import schema
@@ -24,6 +25,7 @@ from lerobot_dagger.schema import ControlSource
 from lerobot_dagger.strategies import DAggerConfig, Decision, HGDAggerConfig, Strategy
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+COSINE = CosineDecayWithWarmupSchedulerConfig(num_warmup_steps=0, num_decay_steps=4, peak_lr=1e-3, decay_lr=1e-5)
 
 
 def tiny_act() -> ACTConfig:
@@ -37,7 +39,7 @@ def tiny_act() -> ACTConfig:
 def tiny_config(out: Path, **overrides) -> RunConfig:
     base = dict(
         output_dir=out, episode_length=20, initial_demos=2, rounds=1, episodes_per_round=2, eval_episodes=2,
-        policy=tiny_act(), strategy=DAggerConfig(beta=0.5), train=TrainSettings(steps=4, warm_start_steps=3, batch_size=4, log_freq=2),
+        policy=tiny_act(), strategy=DAggerConfig(beta=0.5), train=TrainSettings(steps=4, warm_start_steps=3, batch_size=4, log_freq=2, scheduler=COSINE),
     )
     return RunConfig(**(base | overrides))
 
@@ -85,6 +87,9 @@ def test_tiny_run_layout_counts_and_labels(tiny_run):
         assert (Path(m["checkpoint"]) / "model.safetensors").is_file()
     # Round 0 trains `steps` from scratch; the warm-started round fine-tunes `warm_start_steps`.
     assert [m["train_steps"] for m in metrics] == [4, 3]
+    for m in metrics:  # the run's LR schedule reached LeRobot's trainer in every round
+        train_cfg = json.loads((Path(m["checkpoint"]) / "train_config.json").read_text())
+        assert train_cfg["scheduler"]["type"] == "cosine_decay_with_warmup" and not train_cfg["use_policy_training_preset"]
     assert (out / "success_vs_labels.png").stat().st_size > 0
     assert load_config(out / "config.json").strategy.beta == 0.5
 

@@ -375,12 +375,20 @@ def test_cli_train(dataset_root, tmp_path, capsys):
         "--policy.n_encoder_layers=1", "--policy.n_vae_encoder_layers=1", f"--policy.chunk_size={CHUNK}",
         f"--policy.n_action_steps={CHUNK}", "--policy.device=cpu", "--policy.pretrained_backbone_weights=null",
         "--rounds=[2]", "--view.mode=weighted", "--view.onset_window=5", "--steps=2", "--batch_size=4",
+        "--scheduler.type=cosine_decay_with_warmup", "--scheduler.num_warmup_steps=0", "--scheduler.num_decay_steps=2",
+        "--scheduler.peak_lr=1e-3", "--scheduler.decay_lr=1e-5",
     ])
     assert rc == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["steps"] == 2 and result["num_frames"] == 50
-    config = json.loads((Path(result["checkpoint_dir"]) / "config.json").read_text())
+    checkpoint = Path(result["checkpoint_dir"])
+    config = json.loads((checkpoint / "config.json").read_text())
     assert config["type"] == "act" and config["dim_model"] == 32
+    # The schedule replaced ACT's constant LR preset: after its 2 decay steps the LR is at decay_lr / peak_lr of
+    # the optimizer preset's (ACT's optimizer_lr).
+    assert json.loads((checkpoint / "train_config.json").read_text())["scheduler"]["type"] == "cosine_decay_with_warmup"
+    sched = json.loads((checkpoint.parent / "training_state" / "scheduler_state.json").read_text())
+    assert sched["_last_lr"][0] == pytest.approx(sched["base_lrs"][0] * 1e-2)
 
 
 def test_plain_dataset_without_dagger_columns(tmp_path):
