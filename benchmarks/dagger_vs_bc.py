@@ -8,7 +8,7 @@ interval, and writes one comparison plot.
 
 Usage:
     python benchmarks/dagger_vs_bc.py --config_path configs/transfer_cube_cpu.yaml \
-        --strategies bc hg_dagger dagger --out outputs/compare [--threads 1] [--overrides --rounds=2 ...]
+        --strategies bc hg_dagger dagger --out outputs/compare [--threads 1] [--overrides=--rounds=2 ...]
 """
 
 from __future__ import annotations
@@ -26,7 +26,8 @@ def main() -> None:
     parser.add_argument("--config_path", type=Path, default=Path("configs/transfer_cube_cpu.yaml"))
     parser.add_argument("--strategies", nargs="+", default=["bc", "hg_dagger", "dagger"])
     parser.add_argument("--out", type=Path, default=Path("outputs/compare"))
-    parser.add_argument("--overrides", nargs="*", default=[], help="extra draccus overrides, e.g. --rounds=2")
+    parser.add_argument("--overrides", action="append", default=[],
+                        help="one extra draccus override per use, e.g. --overrides=--rounds=2 (the = keeps argparse off it)")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest on a shared 2-core machine)")
     args = parser.parse_args()
 
