@@ -99,11 +99,14 @@ class ExpertSpec:
     noise_std: float = 0.0
     delay_steps: int = 0
     skill: float = 1.0
+    # Labels that push friction-stalled shoulder / elbow joints a full dead band (off: gym-aloha-like small steps).
+    break_friction: bool = False
 
     def make(self, task: str):
         from lerobot_dagger.envs.aloha.experts import make_expert
 
-        return make_expert(task, noise_std=self.noise_std, delay_steps=self.delay_steps, skill=self.skill, seed=0)
+        return make_expert(task, noise_std=self.noise_std, delay_steps=self.delay_steps, skill=self.skill, seed=0,
+                           break_friction=self.break_friction)
 
 
 class PolicyRunner:

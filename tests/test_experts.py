@@ -269,3 +269,24 @@ def test_insertion_recovers_after_random_joint_targets():
     success, _, _ = _run(env, expert)
     assert success, "no insertion after the random-target perturbation"
     env.close()
+
+
+def test_break_friction_pushes_resting_joints_a_dead_band():
+    """At reset the arms rest and the first REACH step of shoulder / elbow lies inside the friction dead band: with
+    `break_friction` those joints get a full dead band towards their target, nothing else changes, and the expert
+    still solves the task."""
+    env = make_env("transfer_cube")
+    env.reset(seed=0)
+    state = env.unwrapped.get_state()
+    plain, pushing = make_expert("transfer_cube"), make_expert("transfer_cube", break_friction=True)
+    delta = pushing.act(state) - plain.act(state)
+    shoulder_elbow = np.array([0, 1, 2, 7, 8, 9])
+    others = np.setdiff1d(np.arange(14), shoulder_elbow)
+    np.testing.assert_array_equal(delta[others], 0.0)
+    dead = np.concatenate([pushing._dead_band["left"], pushing._dead_band["right"]])
+    changed = delta[shoulder_elbow] != 0
+    assert changed.any()
+    assert np.all(np.abs(delta[shoulder_elbow][changed]) < dead[changed])
+    np.testing.assert_array_equal(pushing.act(state), pushing.act(state))  # still a function of the state
+    ok, _, _ = _run(env, pushing)
+    assert ok

@@ -69,6 +69,9 @@ HOME_FAR = 0.1
 #: HOME_STEP_MAX (a 0.15 rad command error leaves a wrist angle jammed at its bound).
 HOME_STEP = 0.15
 HOME_STEP_MAX = 0.6
+#: `break_friction`: a joint slower than STALL_VEL (rad/s) with a target further than STALL_TOL (rad) counts as stalled.
+STALL_VEL = 0.05
+STALL_TOL = 0.005
 #: A HOME move, once started, continues (Markov: read from the joint velocity) while the arm moves towards the
 #: start pose faster than HOME_MOMENTUM rad/s, with cos > HOME_ALIGN between velocity and the way home, and is
 #: still more than HOME_DONE rad (joint-space norm) from it; so a stalled IK posture is left for the start pose
@@ -221,12 +224,20 @@ class Expert:
         delay_steps: `act` returns the action of the state seen that many calls earlier (0: none).
         skill: in (0, 1]; scales the commanded speed and adds tool-target jitter of (1 - skill) * 1 cm in `act`.
         seed: seed of the `np.random.Generator` that draws noise and jitter.
+        break_friction: where a shoulder / elbow joint is at rest (|qvel| < STALL_VEL) and its target differs from
+            its position by more than STALL_TOL but less than its friction dead band (frictionloss / kp,
+            0.04-0.075 rad), command a full dead band towards the target. Off: the label is the small step from the
+            current pose, which a friction-stalled arm does not follow, so DAgger labels taken at a learner's
+            stalled states teach the stall. Still a pure function of the state (qvel is part of it).
     """
 
     task_name: str = ""
     IK_SETTINGS = IKSettings()
 
-    def __init__(self, *, noise_std: float = 0.0, delay_steps: int = 0, skill: float = 1.0, seed: int | None = None):
+    def __init__(
+        self, *, noise_std: float = 0.0, delay_steps: int = 0, skill: float = 1.0, seed: int | None = None,
+        break_friction: bool = False,
+    ):
         if not (np.isfinite(noise_std) and noise_std >= 0):
             raise ValueError(f"noise_std must be a finite value >= 0, got {noise_std!r}")
         if isinstance(delay_steps, bool) or not isinstance(delay_steps, (int, np.integer)) or delay_steps < 0:
@@ -237,6 +248,7 @@ class Expert:
         self.delay_steps = int(delay_steps)
         self.skill = float(skill)
         self.seed = seed
+        self.break_friction = bool(break_friction)
         self.rng = np.random.default_rng(seed)
         self.task = get_task(self.task_name)
         self.model = load_model(self.task_name)
@@ -250,6 +262,8 @@ class Expert:
         # Position actuator gains of the 6 arm joints (biasprm[1] = -kp), for gravity feed-forward.
         self._kp = {"left": self.model.actuator_gainprm[0:6, 0].copy(), "right": self.model.actuator_gainprm[8:14, 0].copy()}
         friction = self.model.dof_frictionloss[self._arm_dof["left"]]
+        # Friction dead band (rad) of each arm's shoulder and elbow joints: position error below it moves nothing.
+        self._dead_band = {arm: self.model.dof_frictionloss[self._arm_dof[arm][:3]] / self._kp[arm][:3] for arm in ARMS}
         self._home_step = np.clip(friction / self._kp["left"], HOME_STEP, HOME_STEP_MAX)
         self._finger_geoms = {
             arm: tuple(
@@ -392,9 +406,22 @@ class Expert:
             # Gravity feed-forward: a position actuator holds q only if ctrl = q + qfrc_bias / kp.
             bias = self.data.qfrc_bias[self._arm_dof[arm]]
             joints = q[ARM_QPOS[arm]] if plans[arm].joints is None else plans[arm].joints
+            if self.break_friction and plans[arm].joints is None:
+                joints = self._break_friction(arm, joints)
             action[7 * i : 7 * i + 6] = joints + bias / self._kp[arm]
             action[GRIPPER_INDICES[i]] = plans[arm].gripper
         return action
+
+    def _break_friction(self, arm: str, joints: np.ndarray) -> np.ndarray:
+        """(6,) joint targets with the resting shoulder / elbow joints pushed a full dead band (see `break_friction`)."""
+        cur = self.data.qpos[ARM_QPOS[arm][:3]]
+        vel = self.data.qvel[self._arm_dof[arm][:3]]
+        dead = self._dead_band[arm]
+        step = joints[:3] - cur
+        stalled = (np.abs(vel) < STALL_VEL) & (np.abs(step) > STALL_TOL) & (np.abs(step) < dead)
+        out = joints.copy()
+        out[:3] = np.where(stalled, cur + np.sign(step) * dead, joints[:3])
+        return out
 
     def _unwound(self, arm: str, cur_rot: np.ndarray, plan: _Plan) -> np.ndarray:
         """The plan's rotation, or that rotation rolled by π about the gripper's pointing axis (the two fingers
@@ -762,8 +789,9 @@ _EXPERTS: dict[str, type[Expert]] = {"transfer_cube": TransferCubeExpert, "inser
 
 
 def make_expert(
-    task: str, *, noise_std: float = 0.0, delay_steps: int = 0, skill: float = 1.0, seed: int | None = None
+    task: str, *, noise_std: float = 0.0, delay_steps: int = 0, skill: float = 1.0, seed: int | None = None,
+    break_friction: bool = False,
 ) -> Expert:
     """The closed-loop scripted expert of `task` ('transfer_cube' / 'insertion'); see `Expert` for the options."""
     get_task(task)  # clear error for unknown names
-    return _EXPERTS[task](noise_std=noise_std, delay_steps=delay_steps, skill=skill, seed=seed)
+    return _EXPERTS[task](noise_std=noise_std, delay_steps=delay_steps, skill=skill, seed=seed, break_friction=break_friction)
