@@ -283,7 +283,7 @@ def test_break_friction_pushes_resting_joints_a_dead_band():
     shoulder_elbow = np.array([0, 1, 2, 7, 8, 9])
     others = np.setdiff1d(np.arange(14), shoulder_elbow)
     np.testing.assert_array_equal(delta[others], 0.0)
-    dead = np.concatenate([pushing._dead_band["left"], pushing._dead_band["right"]])
+    dead = np.concatenate([pushing._dead_band["left"][:3], pushing._dead_band["right"][:3]])
     changed = delta[shoulder_elbow] != 0
     assert changed.any()
     assert np.all(np.abs(delta[shoulder_elbow][changed]) < dead[changed])

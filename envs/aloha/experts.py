@@ -261,10 +261,9 @@ class Expert:
         self._arm_dof = {arm: np.array([self.model.jnt_dofadr[j] for j in ARM_QPOS[arm]]) for arm in ARMS}
         # Position actuator gains of the 6 arm joints (biasprm[1] = -kp), for gravity feed-forward.
         self._kp = {"left": self.model.actuator_gainprm[0:6, 0].copy(), "right": self.model.actuator_gainprm[8:14, 0].copy()}
-        friction = self.model.dof_frictionloss[self._arm_dof["left"]]
-        # Friction dead band (rad) of each arm's shoulder and elbow joints: position error below it moves nothing.
-        self._dead_band = {arm: self.model.dof_frictionloss[self._arm_dof[arm][:3]] / self._kp[arm][:3] for arm in ARMS}
-        self._home_step = np.clip(friction / self._kp["left"], HOME_STEP, HOME_STEP_MAX)
+        # Friction dead band (rad) of each arm joint, frictionloss / kp: a position error below it moves nothing.
+        self._dead_band = {arm: self.model.dof_frictionloss[self._arm_dof[arm]] / self._kp[arm] for arm in ARMS}
+        self._home_step = np.clip(self._dead_band["left"], HOME_STEP, HOME_STEP_MAX)
         self._finger_geoms = {
             arm: tuple(
                 mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"vx300s_{arm}/10_{side}_gripper_finger")
@@ -416,7 +415,7 @@ class Expert:
         """(6,) joint targets with the resting shoulder / elbow joints pushed a full dead band (see `break_friction`)."""
         cur = self.data.qpos[ARM_QPOS[arm][:3]]
         vel = self.data.qvel[self._arm_dof[arm][:3]]
-        dead = self._dead_band[arm]
+        dead = self._dead_band[arm][:3]
         step = joints[:3] - cur
         stalled = (np.abs(vel) < STALL_VEL) & (np.abs(step) > STALL_TOL) & (np.abs(step) < dead)
         out = joints.copy()
