@@ -4,9 +4,9 @@ What it does (nothing else):
   1. records `--demos` expert demonstrations of the preset's task/observations into `<workdir>/demos`
      (seeds `collection_seed(cfg.seed, 0, i)`, the same seeds as round 0 of `lerobot-dagger run`; an existing
      dataset with those episodes is reused, see `collect_round`);
-  2. trains the preset's `policy` with its `train.steps` / `train.batch_size` from scratch through
-     `lerobot_dagger.training.train_policy` (LeRobot's trainer), view mode "all" (every demo frame is an expert
-     label, so "labels"/"weighted" would select the same frames);
+  2. trains the preset's `policy` with its `train` settings (steps, batch size, LR scheduler, relative actions)
+     from scratch through `lerobot_dagger.training.train_policy` (LeRobot's trainer), view mode "all" (every
+     demo frame is an expert label, so "labels"/"weighted" would select the same frames);
   3. evaluates the final checkpoint on `--eval-episodes` held-out seeds (`eval_seeds(cfg.seed, M)`, disjoint from
      every collection seed) and prints the success rate with its Wilson 95% interval.
 
@@ -17,7 +17,8 @@ processes share 2 cores; say what you used when you report a number).
 
 Usage:
     MUJOCO_GL=egl HF_HUB_OFFLINE=1 HF_DATASETS_OFFLINE=1 python benchmarks/bc_baseline.py \\
-        --config_path configs/transfer_cube_cpu.yaml --demos 50 --eval-episodes 40 [--steps N] [--workdir DIR]
+        --config_path configs/transfer_cube_cpu.yaml --demos 50 --eval-episodes 40 [--workdir DIR] \
+        [--overrides=--train.steps=6000 --overrides=--seed=1 ...]
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
+import tempfile
 import time
 from pathlib import Path
 
@@ -39,7 +40,8 @@ def main() -> int:
     ap.add_argument("--config_path", required=True, help="a RunConfig YAML (configs/*.yaml): task, policy, train")
     ap.add_argument("--demos", type=int, default=50)
     ap.add_argument("--eval-episodes", type=int, default=40)
-    ap.add_argument("--steps", type=int, default=None, help="override the preset's train.steps")
+    ap.add_argument("--overrides", action="append", default=[],
+                    help="one draccus override of the preset per use, e.g. --overrides=--train.steps=6000")
     ap.add_argument("--workdir", default="/tmp/bc_baseline")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = ap.parse_args()
@@ -52,13 +54,13 @@ def main() -> int:
     from lerobot_dagger.training import TrainingViewConfig, train_policy
 
     torch.set_num_threads(args.threads)
-    cfg = load_config(Path(args.config_path))
-    steps = args.steps or cfg.train.steps
+    cfg = load_config(Path(args.config_path), args.overrides)
+    steps = cfg.train.steps
     work = Path(args.workdir)
     demos = work / "demos"
     seeds = [collection_seed(cfg.seed, 0, i) for i in range(args.demos)]
     t0 = time.perf_counter()
-    counts = collect_round(demos, scene=cfg.scene, strategy=BCConfig(), round_index=0, seeds=seeds, checkpoint=None,
+    counts = collect_round(demos, scene=cfg.scene, strategy=cfg.demos, round_index=0, seeds=seeds, checkpoint=None,
                            expert=cfg.expert, features=cfg.features(), use_videos=cfg.use_videos,
                            repo_id="local/bc_baseline_demos")
     record_s = time.perf_counter() - t0
@@ -68,14 +70,19 @@ def main() -> int:
             "n_action_steps", "temporal_ensemble_coeff", "kl_weight", "dropout", "optimizer_lr", "optimizer_weight_decay")
     settings = {k: getattr(p, k) for k in keys if hasattr(p, k)}
     print(f"preset {args.config_path}: task={cfg.task} obs={cfg.obs_type} policy={json.dumps(settings)}")
-    print(f"train: steps={steps} batch_size={cfg.train.batch_size} seed={cfg.seed} view=all threads={args.threads}")
+    sched = None if cfg.train.scheduler is None else cfg.train.scheduler.type
+    print(f"train: steps={steps} batch_size={cfg.train.batch_size} scheduler={sched} "
+          f"relative_actions={cfg.train.relative_actions} seed={cfg.seed} view=all threads={args.threads} "
+          f"overrides={args.overrides}")
+    print(f"demos: {cfg.demos.params()}")
     print(f"demos: {args.demos} recorded/reused in {record_s:.0f}s -> {demos}; counts of this call: {json.dumps(counts)}")
 
-    out = work / f"train_{int(time.time())}"
-    shutil.rmtree(out, ignore_errors=True)
+    # A fresh folder per call: two runs started in the same second must not share (and overwrite) a checkpoint.
+    out = Path(tempfile.mkdtemp(prefix="train_", dir=work)) / "run"
     res = train_policy(demos, repo_id="local/bc_baseline_demos", policy=p, output_dir=out, steps=steps,
                        batch_size=cfg.train.batch_size, view=TrainingViewConfig(mode="all"), seed=cfg.seed,
-                       num_workers=cfg.train.num_workers, log_freq=cfg.train.log_freq)
+                       num_workers=cfg.train.num_workers, log_freq=cfg.train.log_freq,
+                       scheduler=cfg.train.scheduler, relative_actions=cfg.train.relative_actions)
     print(f"trained {res.steps} steps on {res.num_frames} frames in {res.seconds:.0f}s "
           f"({res.steps / res.seconds:.2f} steps/s, whole train() call), final loss {res.final_loss:.4f}")
 

@@ -21,6 +21,7 @@ the data are identical for any N.
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import logging
 import multiprocessing
@@ -32,6 +33,7 @@ import numpy as np
 
 from lerobot_dagger import schema
 from lerobot_dagger.errors import SimulationUnstableError
+from lerobot_dagger.relative_actions import has_relative_steps
 from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, make_strategy
 
 logger = logging.getLogger(__name__)
@@ -139,10 +141,15 @@ class PolicyRunner:
         )
         self.input_keys = tuple(config.input_features)
         self.device = device
+        # A checkpoint trained on relative action chunks (lerobot_dagger.relative_actions) must anchor every chunk
+        # at the state it was predicted from; the per-step select_action path would re-anchor queued actions.
+        self.relative_chunks = has_relative_steps(self.preprocessor, self.postprocessor)
+        self._queue: collections.deque = collections.deque()
 
     def reset(self) -> None:
         """Drop queued actions (new episode or handover)."""
         self.policy.reset()
+        self._queue.clear()
 
     def act(self, obs: dict) -> np.ndarray:
         """(14,) float32 action for one env observation (gym-aloha keys)."""
@@ -155,8 +162,13 @@ class PolicyRunner:
                 tensor = tensor.permute(2, 0, 1).float() / 255.0
             batch[key] = tensor.unsqueeze(0)
         with torch.inference_mode():
-            action = self.postprocessor(self.policy.select_action(self.preprocessor(batch)))
-        return action.squeeze(0).cpu().numpy().astype(np.float32)
+            if not self.relative_chunks:
+                action = self.postprocessor(self.policy.select_action(self.preprocessor(batch)))
+                return action.squeeze(0).cpu().numpy().astype(np.float32)
+            if not self._queue:  # as ACT's select_action, but the chunk is postprocessed whole, at its first state
+                chunk = self.policy.predict_action_chunk(self.preprocessor(batch))[:, : self.policy.config.n_action_steps]
+                self._queue.extend(self.postprocessor(chunk).squeeze(0).cpu().numpy().astype(np.float32))
+            return self._queue.popleft()
 
 
 @dataclass
@@ -226,7 +238,7 @@ def run_episode(
         else:
             label = expert.act(sim.get_state())
             decision = strategy.decide(proposal, label)
-        executed = label if decision.expert_acts else proposal
+        executed = proposal if strategy is None else strategy.execute(decision, proposal, label)
         if uses_policy and expert_in_control is not None and decision.expert_acts != expert_in_control:
             policy.reset()  # handover: the queued chunk was planned for a different situation
         expert_in_control = decision.expert_acts

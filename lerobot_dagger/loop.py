@@ -81,6 +81,9 @@ class TrainSettings:
     # LR schedule instead of the policy's preset (ACT: constant LR), e.g. `type: cosine_decay_with_warmup`
     # (LeRobot's config classes; a schedule shorter than its num_decay_steps is scaled to the round's steps).
     scheduler: LRSchedulerConfig | None = None
+    # ACT only: train on action chunks relative to the state each starts from (grippers absolute); the
+    # checkpoints' processors convert back (`lerobot_dagger.relative_actions`).
+    relative_actions: bool = False
     num_workers: int = 0
     log_freq: int = 200
 
@@ -97,6 +100,9 @@ class RunConfig(SceneConfig):
     strategy: StrategyConfig = field(default_factory=DAggerConfig)
     expert: ExpertSpec = field(default_factory=ExpertSpec)
     initial_demos: int = 10
+    # How the round-0 demonstrations are executed (shared by every strategy), e.g.
+    # `--demos.execution_noise_std=0.02` for DART disturbances with clean labels; plain demonstrations by default.
+    demos: BCConfig = field(default_factory=BCConfig)
     rounds: int = 2
     episodes_per_round: int = 5
     eval_episodes: int = 20
@@ -128,6 +134,7 @@ class RunConfig(SceneConfig):
             raise ConfigError(f"train.steps and train.batch_size must be >= 1, got {self.train.steps}, {self.train.batch_size}")
         if self.train.warm_start_steps is not None and self.train.warm_start_steps < 1:
             raise ConfigError(f"train.warm_start_steps must be None or >= 1, got {self.train.warm_start_steps}")
+        self.demos.validate()
         self.strategy.validate()
 
     def features(self, use_videos: bool | None = None) -> dict[str, dict]:
@@ -271,7 +278,7 @@ def run(cfg: RunConfig) -> Path:
         if r in progress["completed_rounds"]:
             checkpoint = progress["checkpoints"][str(r)]
             continue
-        strategy = BCConfig() if r == 0 else cfg.strategy
+        strategy = cfg.demos if r == 0 else cfg.strategy
         n = cfg.initial_demos if r == 0 else cfg.episodes_per_round
         seeds = [collection_seed(cfg.seed, r, i) for i in range(n)]
         counts = collect_round(
@@ -290,7 +297,7 @@ def run(cfg: RunConfig) -> Path:
             dataset_root, repo_id=f"local/{out.name}", policy=cfg.policy, output_dir=train_dir,
             steps=steps, batch_size=cfg.train.batch_size, rounds=list(range(r + 1)), view=cfg.train.view,
             init_from=init, seed=cfg.seed, num_workers=cfg.train.num_workers, log_freq=cfg.train.log_freq,
-            scheduler=cfg.train.scheduler,
+            scheduler=cfg.train.scheduler, relative_actions=cfg.train.relative_actions,
         )
         train_seconds = time.perf_counter() - t0
         checkpoint = str(result.checkpoint_dir)

@@ -50,6 +50,8 @@ MOTOR_NAMES = [
     for arm in ("left", "right")
     for joint in ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
 ]
+#: Indices of the 12 arm joints in a (14,) action / state (everything but the two grippers, 6 and 13).
+ARM_JOINT_DIMS = [i for i, name in enumerate(MOTOR_NAMES) if not name.endswith("_gripper")]
 
 
 class ControlSource(IntEnum):

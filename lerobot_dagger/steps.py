@@ -51,6 +51,8 @@ class RecordDemosConfig(RecordingConfig):
     """Record expert demonstrations (round 0) into a new or existing LeRobot dataset."""
 
     round: int = 0
+    # How demonstrations are executed, e.g. `--demos.execution_noise_std=0.02` (DART disturbances, clean labels).
+    demos: BCConfig = field(default_factory=BCConfig)
 
 
 @dataclass
@@ -85,7 +87,7 @@ def record_demos(cfg: RecordDemosConfig) -> dict:
     seeds = [collection_seed(cfg.seed, cfg.round, i) for i in range(cfg.episodes)]
     with cfg.live_view() as live:
         return collect_round(
-            Path(cfg.root), scene=cfg.scene, strategy=BCConfig(), round_index=cfg.round, seeds=seeds, checkpoint=None,
+            Path(cfg.root), scene=cfg.scene, strategy=cfg.demos, round_index=cfg.round, seeds=seeds, checkpoint=None,
             expert=cfg.expert, features=cfg.features(cfg.use_videos), use_videos=cfg.use_videos, num_envs=cfg.num_envs,
             repo_id=f"local/{Path(cfg.root).name}", live=live,
         )

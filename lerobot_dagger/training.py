@@ -54,6 +54,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.optim.schedulers import LRSchedulerConfig
 
 from lerobot_dagger.errors import CheckpointNotFoundError, ConfigError, DatasetMismatchError, DatasetNotFoundError
+from lerobot_dagger.relative_actions import checkpoint_uses_relative_actions
 from lerobot_dagger.schema import DAGGER_ROUND, EXPERT_LABELED, INTERVENTION
 
 logger = logging.getLogger(__name__)
@@ -320,6 +321,8 @@ class TrainingView(torch.utils.data.Dataset):
     valid iff j lies in the contiguous `expert_labeled` run containing i (within the episode); other targets
     are padding (`action_is_pad=True`) and hold the nearest label of the run (clamped, like LeRobot's
     episode-end padding). For an unlabelled frame every target is padding (it is never sampled there).
+    With `relative_actions=True` the items are the same and `view.meta.stats["action"]` are the stats of relative
+    chunks (`action[t+k] - observation.state[t]` off the grippers), which the policy's preprocessor then trains on.
 
     Non-camera columns live in memory as (N, *shape) tensors (a few MB per 100k frames of 14-D state); camera
     features (image or video) and image transforms still go through the base dataset's reader, so this view
@@ -327,11 +330,12 @@ class TrainingView(torch.utils.data.Dataset):
     `episodes`, `absolute_to_relative_idx`, `features`, `fps`, ...) are the base dataset's.
     """
 
-    def __init__(self, base, config: TrainingViewConfig | None = None):
+    def __init__(self, base, config: TrainingViewConfig | None = None, *, relative_actions: bool = False):
         from lerobot.datasets.feature_utils import get_delta_indices
 
         self.base = base
         self.config = config or TrainingViewConfig()
+        self.relative_actions = relative_actions
         hf = base.hf_dataset
         n = len(hf)
         self._n = n
@@ -392,6 +396,23 @@ class TrainingView(torch.utils.data.Dataset):
         self._lab_start_t = torch.from_numpy(self.label_start)
         self._lab_end_t = torch.from_numpy(self.label_end)
         self._deltas_t = {k: torch.from_numpy(v) for k, v in self.delta_indices.items()}
+        if relative_actions:
+            self._use_relative_action_stats()
+
+    def _use_relative_action_stats(self) -> None:
+        """`self.meta`: a shallow copy of the base's whose `stats["action"]` are those of relative chunks.
+
+        The trainer builds its normalizer from `dataset.meta.stats`; the chunks themselves are converted by the
+        relative step in the policy's preprocessor (`lerobot_dagger.relative_actions`), not here.
+        """
+        from lerobot_dagger.relative_actions import relative_action_stats
+
+        chunk = len(self.delta_indices.get(_ACTION, ()))
+        if chunk < 1:
+            raise ConfigError("relative actions need a policy that predicts an action chunk (action delta indices)")
+        meta = copy.copy(self.base.meta)
+        meta.stats = {**self.base.meta.stats, _ACTION: relative_action_stats(self.base.hf_dataset, meta.features, chunk)}
+        self.meta = meta
 
     def _flag(self, key: str) -> np.ndarray | None:
         return self._columns[key].numpy().astype(bool).reshape(self._n) if key in self._columns else None
@@ -468,8 +489,9 @@ class _RunState:
 
 
 @contextlib.contextmanager
-def _trainer_hooks(view_config: TrainingViewConfig) -> Iterator[_RunState]:
-    """Swap `make_train_eval_datasets`, `EpisodeAwareSampler` and `update_policy` in `lerobot_train` for one call.
+def _trainer_hooks(view_config: TrainingViewConfig, relative_actions: bool = False) -> Iterator[_RunState]:
+    """Swap `make_train_eval_datasets`, `EpisodeAwareSampler`, `update_policy` (and `make_pre_post_processors`)
+    in `lerobot_train` for one call.
 
     `lerobot.scripts.lerobot_train.train` (0.6.1) resolves these three names in its module globals when it
     runs, so replacing the module attributes changes what that call uses without forking the trainer:
@@ -477,14 +499,17 @@ def _trainer_hooks(view_config: TrainingViewConfig) -> Iterator[_RunState]:
         (the eval split, if any, stays stock);
       * `EpisodeAwareSampler(from, to, episode_indices_to_use=, drop_n_last_frames=, shuffle=, seed=, ...)`
         → a `WeightedFrameSampler` over the view's frame weights, honouring the drop counts and the seed;
-      * `update_policy(...)` → the stock function, then the step's loss is recorded (for `TrainResult`).
+      * `update_policy(...)` → the stock function, then the step's loss is recorded (for `TrainResult`);
+      * with `relative_actions`, `make_pre_post_processors(...)` → the stock pipelines plus LeRobot's relative /
+        absolute action steps (`lerobot_dagger.relative_actions.add_relative_steps`), so training converts each
+        chunk and every checkpoint `train()` saves carries the conversion.
     The originals are restored on exit, also on exceptions. Not re-entrant: concurrent training runs in one
     process would see each other's hooks, so a second entry raises.
     """
     import lerobot
     import lerobot.scripts.lerobot_train as lt
 
-    names = ("make_train_eval_datasets", "EpisodeAwareSampler", "update_policy")
+    names = ("make_train_eval_datasets", "EpisodeAwareSampler", "update_policy", "make_pre_post_processors")
     missing = [n for n in names if not hasattr(lt, n)]
     if missing:
         raise RuntimeError(
@@ -503,7 +528,7 @@ def _trainer_hooks(view_config: TrainingViewConfig) -> Iterator[_RunState]:
 
     def make_train_eval_datasets(cfg):
         dataset, eval_dataset = originals["make_train_eval_datasets"](cfg)
-        state.view = TrainingView(dataset, view_config)
+        state.view = TrainingView(dataset, view_config, relative_actions=relative_actions)
         return state.view, eval_dataset
 
     def episode_aware_sampler(*args, drop_n_first_frames: int = 0, drop_n_last_frames: int = 0, seed: int = 0, **kwargs):
@@ -522,10 +547,21 @@ def _trainer_hooks(view_config: TrainingViewConfig) -> Iterator[_RunState]:
         state.losses.append(float(out[0].loss.val))
         return out
 
+    def make_pre_post_processors(*args, **kwargs):
+        preprocessor, postprocessor = originals["make_pre_post_processors"](*args, **kwargs)
+        if relative_actions:
+            if state.view is None:
+                raise RuntimeError("The trainer built its processors before its dataset; lerobot_train changed")
+            from lerobot_dagger.relative_actions import add_relative_steps
+
+            add_relative_steps(preprocessor, postprocessor, state.view.meta.features[_ACTION]["names"])
+        return preprocessor, postprocessor
+
     try:
         lt.make_train_eval_datasets = make_train_eval_datasets
         lt.EpisodeAwareSampler = episode_aware_sampler
         lt.update_policy = update_policy
+        lt.make_pre_post_processors = make_pre_post_processors
         yield state
     finally:
         for n, fn in originals.items():
@@ -671,6 +707,7 @@ def train_policy(
     log_freq: int = 100,
     save_freq: int = 0,
     scheduler: LRSchedulerConfig | None = None,
+    relative_actions: bool = False,
 ) -> TrainResult:
     """Train `policy` on a local LeRobot dataset with LeRobot's own trainer and an intervention-aware view.
 
@@ -694,6 +731,10 @@ def train_policy(
         save_freq: steps between intermediate checkpoints; <= 0 saves only the final one.
         scheduler: a LeRobot `LRSchedulerConfig` (e.g. `CosineDecayWithWarmupSchedulerConfig`) used instead of the
             policy's scheduler preset, with the policy's optimizer preset; None = the policy's presets.
+        relative_actions: train ACT on action chunks relative to the state they start from (grippers absolute),
+            with checkpoints whose processors convert back (`lerobot_dagger.relative_actions`; run them with
+            `lerobot_dagger.collect.PolicyRunner`, which anchors each chunk at its first state). A warm start
+            keeps the setting of the checkpoint it starts from.
 
     Returns:
         `TrainResult` with the final `pretrained_model` folder, steps, seconds and the training loss.
@@ -729,9 +770,19 @@ def train_policy(
         ckpt_type = json.loads((ckpt / "config.json").read_text()).get("type")
         if ckpt_type != policy.type:
             raise ConfigError(f"init_from={str(ckpt)!r} holds a {ckpt_type!r} policy but policy.type is {policy.type!r}")
+        if checkpoint_uses_relative_actions(ckpt) != relative_actions:
+            raise ConfigError(
+                f"init_from={str(ckpt)!r} was trained with relative_actions={not relative_actions} but "
+                f"relative_actions={relative_actions}; a warm start keeps the checkpoint's action representation"
+            )
         policy.pretrained_path = ckpt
     else:
         policy.pretrained_path = None
+    if relative_actions and (policy.type != "act" or getattr(policy, "temporal_ensemble_coeff", None) is not None):
+        raise ConfigError(
+            f"relative_actions=True needs an ACT policy without temporal ensembling (chunks are executed whole); got "
+            f"policy.type={policy.type!r}, temporal_ensemble_coeff={getattr(policy, 'temporal_ensemble_coeff', None)}"
+        )
     if policy.type == "diffusion" and view.masks_unlabeled and not getattr(policy, "do_mask_loss_for_padding", False):
         logger.warning(
             "Diffusion with mode=%r and do_mask_loss_for_padding=False: targets past a labelled segment are "
@@ -749,7 +800,7 @@ def train_policy(
         policy.type, root, rounds, "all" if episodes is None else len(episodes), view.mode, steps, batch_size, output_dir,
     )
     t0 = time.perf_counter()
-    with _plain_argv(), _trainer_hooks(view) as state:
+    with _plain_argv(), _trainer_hooks(view, relative_actions) as state:
         lt.train(cfg)
     seconds = time.perf_counter() - t0
 
@@ -810,6 +861,8 @@ class TrainCLIConfig:
     #: `--scheduler.type=cosine_decay_with_warmup --scheduler.num_warmup_steps=100 --scheduler.num_decay_steps=3000
     #: --scheduler.peak_lr=1e-3 --scheduler.decay_lr=1e-5`; unset = the policy's presets.
     scheduler: LRSchedulerConfig | None = None
+    #: ACT only: train on action chunks relative to their first state (grippers absolute); checkpoints convert back.
+    relative_actions: bool = False
 
 
 def _cli_main(cfg: TrainCLIConfig) -> TrainResult:
@@ -831,6 +884,7 @@ def _cli_main(cfg: TrainCLIConfig) -> TrainResult:
         log_freq=cfg.log_freq,
         save_freq=cfg.save_freq,
         scheduler=cfg.scheduler,
+        relative_actions=cfg.relative_actions,
     )
     print(json.dumps({k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(result).items() if k != "losses"}))
     return result

@@ -56,6 +56,48 @@ def test_bc_is_pure_demonstration():
     assert not BCConfig().needs_policy and DAggerConfig().needs_policy
 
 
+def test_bc_dart_noise_moves_the_arms_and_keeps_clean_labels():
+    from lerobot_dagger.schema import ARM_JOINT_DIMS
+
+    assert ARM_JOINT_DIMS == [0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12]
+    label = np.linspace(-1, 1, 14).astype(np.float32)
+    plain = make_strategy(BCConfig(), 0)
+    plain.reset(np.random.default_rng(0))
+    assert plain.execute(plain.decide(None, label), None, label) is label
+
+    def offsets(seed, n=4000, **kw):
+        strategy = make_strategy(BCConfig(execution_noise_std=0.02, **kw), 0)
+        strategy.reset(np.random.default_rng(seed))
+        out = []
+        for _ in range(n):
+            decision = strategy.decide(None, label)
+            assert decision.labeled and decision.expert_acts  # the recorded label is the clean expert action
+            executed = strategy.execute(decision, None, label)
+            assert executed.dtype == label.dtype and executed.shape == (14,)
+            out.append(executed.astype(np.float64) - label)
+        return np.array(out)
+
+    d = offsets(0)
+    assert np.all(d[:, [6, 13]] == 0)  # grippers untouched
+    arm = d[:, ARM_JOINT_DIMS]
+    assert 0.017 < arm.std() < 0.023  # the stationary std
+    lag1 = np.mean([np.corrcoef(arm[1:, j], arm[:-1, j])[0, 1] for j in range(12)])
+    assert 0.85 < lag1 < 0.95  # AR(1) with corr 0.9
+    white = offsets(0, execution_noise_corr=0.0)[:, ARM_JOINT_DIMS]
+    assert abs(np.mean([np.corrcoef(white[1:, j], white[:-1, j])[0, 1] for j in range(12)])) < 0.05
+    assert np.array_equal(offsets(3, n=50), offsets(3, n=50)) and not np.array_equal(offsets(3, n=50), offsets(4, n=50))
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [({"execution_noise_std": -0.1}, "-0.1"), ({"execution_noise_std": float("inf")}, "inf"),
+     ({"execution_noise_corr": 1.0}, "1.0"), ({"execution_noise_corr": -0.5}, "-0.5")],
+)
+def test_bc_config_errors(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        make_strategy(BCConfig(**kwargs), 0)
+
+
 def test_hg_dagger_gate_takes_over_and_hands_back():
     cfg = HGDAggerConfig(threshold=0.5, window=3, release_threshold=0.2, release_window=2, min_takeover_steps=4)
     strategy = make_strategy(cfg, 1)
@@ -99,3 +141,22 @@ def test_registry_and_cli_selection():
     assert parsed.strategy.params()["type"] == "dagger"
     with pytest.raises(SystemExit):  # draccus lists the known choices for an unknown name
         draccus.parse(Holder, args=["--strategy.type=dagr"])
+
+
+def test_dart_demo_episode_records_clean_labels_and_noisy_execution():
+    """Through the real collection loop: `action` = `expert_action` (clean), `executed_action` = it + the noise."""
+    from lerobot_dagger.collect import ExpertSpec, SceneConfig, run_episode
+    from lerobot_dagger.schema import ARM_JOINT_DIMS
+
+    scene = SceneConfig(episode_length=30)
+    env, expert = scene.make_env(), ExpertSpec().make("transfer_cube")
+    strategy = make_strategy(BCConfig(execution_noise_std=0.02), 0)
+    frames = run_episode(env, 5, strategy=strategy, expert=expert, features=scene.features(False)).frames
+    again = run_episode(env, 5, strategy=strategy, expert=expert, features=scene.features(False)).frames
+    env.close()
+    assert len(frames) == 30
+    action = np.stack([f["action"] for f in frames])
+    assert np.array_equal(action, np.stack([f["expert_action"] for f in frames]))
+    offset = np.stack([f["executed_action"] for f in frames]).astype(np.float64) - action
+    assert np.all(offset[:, [6, 13]] == 0) and 0.01 < offset[:, ARM_JOINT_DIMS].std() < 0.03
+    assert np.array_equal(action, np.stack([f["action"] for f in again]))  # same seed, same episode

@@ -114,6 +114,16 @@ def _stock(root, episodes=None, action_deltas=range(CHUNK), obs_deltas=None):
     return LeRobotDataset(REPO_ID, root=root, episodes=episodes, delta_timestamps=dt, return_uint8=True)
 
 
+def _features(dataset) -> tuple[dict, dict]:
+    """(input_features, output_features) of a policy trained on `dataset`, as LeRobot's `make_policy` sets them."""
+    from lerobot.configs.types import FeatureType
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    features = dataset_to_policy_features(dataset.meta.features)
+    outputs = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
+    return {k: f for k, f in features.items() if k not in outputs}, outputs
+
+
 def _assert_items_equal(a: dict, b: dict, where: str) -> None:
     assert a.keys() == b.keys(), f"{where}: keys differ: {a.keys() ^ b.keys()}"
     for k in a:
@@ -411,3 +421,115 @@ def test_plain_dataset_without_dagger_columns(tmp_path):
         TrainingView(stock, TrainingViewConfig(mode="labels"))
     with pytest.raises(DatasetMismatchError, match="dagger_round"):
         episodes_for_rounds(tmp_path / "plain", [0])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Relative actions
+# ---------------------------------------------------------------------------------------------------------------
+def test_relative_actions_train_on_chunks_relative_to_their_first_state(dataset_root):
+    """The view keeps the items and swaps the action stats; the inserted LeRobot step converts each chunk."""
+    from lerobot.processor import NormalizerProcessorStep, RelativeActionsProcessorStep
+
+    from lerobot_dagger.relative_actions import add_relative_steps, relative_mask
+    from lerobot_dagger.schema import MOTOR_NAMES
+
+    mask = relative_mask(MOTOR_NAMES)
+    assert [n for n, m in zip(MOTOR_NAMES, mask) if not m] == ["left_gripper", "right_gripper"]
+    stock = _stock(dataset_root)
+    absolute = TrainingView(stock, TrainingViewConfig(mode="labels"))
+    view = TrainingView(stock, TrainingViewConfig(mode="labels"), relative_actions=True)
+    for i in (0, 45, 52, 100):
+        _assert_items_equal(absolute[i], view[i], f"frame {i}")
+    # Stats of every full in-episode chunk relative to its first state (not the base's absolute stats).
+    actions = stock.hf_dataset.with_format("numpy")["action"]
+    states = stock.hf_dataset.with_format("numpy")["observation.state"]
+    rel = []
+    start = 0
+    for length, *_ in EPISODES:
+        for t in range(start, start + length - CHUNK + 1):
+            rel.append(actions[t : t + CHUNK] - states[t] * mask)
+        start += length
+    rel = np.concatenate(rel)
+    assert np.allclose(view.meta.stats["action"]["mean"], rel.mean(0), atol=1e-5)
+    assert np.allclose(view.meta.stats["action"]["std"], rel.std(0), atol=1e-4)
+    assert not np.allclose(stock.meta.stats["action"]["mean"], view.meta.stats["action"]["mean"])
+    assert view.meta.stats["observation.state"] is stock.meta.stats["observation.state"]
+
+    # The pair goes around the normalizer; the relative step turns a (B, T, D) chunk into chunk - state[t].
+    from lerobot.policies.factory import make_pre_post_processors
+
+    config = _tiny_act()
+    config.input_features, config.output_features = _features(stock)
+    pre, post = make_pre_post_processors(config, dataset_stats=view.meta.stats)
+    add_relative_steps(pre, post, MOTOR_NAMES)
+    add_relative_steps(pre, post, MOTOR_NAMES)  # idempotent
+    kinds = [type(s) for s in pre.steps]
+    assert kinds.count(RelativeActionsProcessorStep) == 1
+    assert kinds.index(RelativeActionsProcessorStep) + 1 == kinds.index(NormalizerProcessorStep)
+    batch = torch.utils.data.default_collate([absolute[i] for i in (3, 60)])
+    out = pre(dict(batch))
+    expected = batch["action"] - batch["observation.state"][:, None, :] * torch.from_numpy(mask)
+    mean, std = (torch.as_tensor(view.meta.stats["action"][k], dtype=torch.float32) for k in ("mean", "std"))
+    assert torch.allclose(out["action"], (expected - mean) / (std + 1e-8), atol=1e-4)
+    # ... and the postprocessor adds the cached state back to a whole chunk.
+    back = post(out["action"])
+    assert torch.allclose(back, batch["action"], atol=1e-4)
+
+
+def test_relative_checkpoint_anchors_each_chunk_at_its_first_state(dataset_root, tmp_path):
+    """The saved processors add the state back on the arm joints only, a chunk at a time; warm starts keep it."""
+    from lerobot_dagger.collect import PolicyRunner
+    from lerobot_dagger.envs import make_env
+    from lerobot_dagger.relative_actions import checkpoint_uses_relative_actions, relative_mask
+    from lerobot_dagger.schema import MOTOR_NAMES
+
+    r1 = train_policy(dataset_root, repo_id=REPO_ID, policy=_tiny_act(n_action_steps=3), output_dir=tmp_path / "rel",
+                      steps=3, batch_size=8, relative_actions=True)
+    assert checkpoint_uses_relative_actions(r1.checkpoint_dir)
+    norm = next(r1.checkpoint_dir.glob("policy_postprocessor_step_*_unnormalizer_processor.safetensors"))
+    from safetensors.torch import load_file
+
+    stats = json.loads((dataset_root / "meta" / "stats.json").read_text())
+    action_mean = load_file(norm)["action.mean"].numpy()
+    assert not np.allclose(action_mean, stats["action"]["mean"], atol=1e-3)  # relative stats, not the dataset's
+
+    mask = relative_mask(MOTOR_NAMES)
+    runner = PolicyRunner(r1.checkpoint_dir)
+    raw = PolicyRunner(r1.checkpoint_dir)
+    assert runner.relative_chunks
+    for step in raw.postprocessor.steps:  # the same policy without the state added back
+        if type(step).__name__ == "AbsoluteActionsProcessorStep":
+            step.enabled = False
+    env = make_env("transfer_cube", obs_type="state")
+    obs, _ = env.reset(seed=3)
+    for t in range(7):  # n_action_steps=3: chunks start at t = 0, 3, 6, each anchored at its first state
+        if t % 3 == 0:
+            anchor = obs["agent_pos"].copy()
+        a, d = runner.act(obs), raw.act(obs)
+        assert np.allclose(a[mask], d[mask] + anchor[mask], atol=1e-5), t
+        assert np.array_equal(a[~mask], d[~mask])
+        if t % 3:  # a queued action: not re-anchored at the current state
+            assert not np.allclose(a[mask], d[mask] + obs["agent_pos"][mask], atol=1e-5), t
+        obs, *_ = env.step(a)
+    runner.reset()
+    assert not runner._queue
+    env.close()
+
+    # Warm starts keep the representation (and the steps are not inserted twice); a mismatch is refused.
+    r2 = train_policy(dataset_root, repo_id=REPO_ID, policy=_tiny_act(n_action_steps=3), output_dir=tmp_path / "rel2",
+                      steps=1, batch_size=8, relative_actions=True, init_from=r1.checkpoint_dir)
+    pre = json.loads((r2.checkpoint_dir / "policy_preprocessor.json").read_text())["steps"]
+    assert [s["registry_name"] for s in pre].count("relative_actions_processor") == 1
+    with pytest.raises(ConfigError, match="relative_actions"):
+        train_policy(dataset_root, repo_id=REPO_ID, policy=_tiny_act(), output_dir=tmp_path / "x", steps=1,
+                     batch_size=8, init_from=r1.checkpoint_dir)
+    absolute = train_policy(dataset_root, repo_id=REPO_ID, policy=_tiny_act(), output_dir=tmp_path / "abs", steps=1,
+                            batch_size=8)
+    assert not checkpoint_uses_relative_actions(absolute.checkpoint_dir)
+    assert not PolicyRunner(absolute.checkpoint_dir).relative_chunks
+    with pytest.raises(ConfigError, match="temporal_ensemble_coeff"):
+        train_policy(dataset_root, repo_id=REPO_ID, policy=_tiny_act(n_action_steps=1, temporal_ensemble_coeff=0.01),
+                     output_dir=tmp_path / "z", steps=1, batch_size=8, relative_actions=True)
+    with pytest.raises(ConfigError, match="relative_actions"):
+        train_policy(dataset_root, repo_id=REPO_ID, policy=_tiny_act(), output_dir=tmp_path / "y", steps=1,
+                     batch_size=8, init_from=absolute.checkpoint_dir, relative_actions=True)

@@ -83,6 +83,10 @@ class Strategy(abc.ABC):
     def decide(self, policy_action: np.ndarray | None, expert_action: np.ndarray) -> Decision:
         """Decide the current step from the learner's proposal (None without a learner) and the expert label."""
 
+    def execute(self, decision: Decision, policy_action: np.ndarray | None, expert_action: np.ndarray) -> np.ndarray:
+        """The action sent to the env for `decision`: the expert's if it acts, else the learner's proposal."""
+        return expert_action if decision.expert_acts else policy_action
+
     def episode_params(self) -> dict:
         """Parameters in force for this round (e.g. the scheduled β), stored with each episode."""
         return self.config.params()
