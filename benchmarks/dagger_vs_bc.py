@@ -6,9 +6,15 @@ the same expert demonstrations for every strategy; `bc` then records more demons
 collect corrections), then prints per round: cumulative expert labels and held-out success with its Wilson 95%
 interval, and writes one comparison plot.
 
+With `--reeval N`, every round's checkpoint of every strategy is evaluated again on N held-out seeds
+(`eval_seeds(seed, N)`, disjoint from all collection seeds; the run's own evaluation used the first
+`eval_episodes` of them), printed with Wilson 95% intervals and written to `<out>/reeval_<N>.jsonl`: 40 episodes
+give intervals of about ±15 points, 200 about ±7. Finished runs are not repeated (they resume as complete), so
+`--reeval` can follow a comparison already on disk.
+
 Usage:
     python benchmarks/dagger_vs_bc.py --config_path configs/transfer_cube_cpu.yaml \
-        --strategies bc hg_dagger dagger --out outputs/compare [--threads 1] [--overrides=--rounds=2 ...]
+        --strategies bc hg_dagger dagger --out outputs/compare [--threads 1] [--overrides=--rounds=2 ...] [--reeval 200]
 """
 
 from __future__ import annotations
@@ -29,13 +35,15 @@ def main() -> None:
     parser.add_argument("--overrides", action="append", default=[],
                         help="one extra draccus override per use, e.g. --overrides=--rounds=2 (the = keeps argparse off it)")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest on a shared 2-core machine)")
+    parser.add_argument("--reeval", type=int, default=0, metavar="N",
+                        help="evaluate every round's checkpoint again on N held-out seeds (0: no)")
     args = parser.parse_args()
 
     import torch
 
     torch.set_num_threads(args.threads)
 
-    metrics = []
+    metrics, configs = [], []
     for strategy in args.strategies:
         out = args.out / strategy
         cfg = load_config(args.config_path, [f"--output_dir={out}", *args.overrides])
@@ -44,6 +52,7 @@ def main() -> None:
         cfg.resume = out.exists()
         run(cfg)
         metrics.append(out / "metrics.jsonl")
+        configs.append(cfg)
 
     from lerobot_dagger.plots import plot_runs
 
@@ -57,6 +66,31 @@ def main() -> None:
             ci = f"[{m['success_ci_low']:.2f}, {m['success_ci_high']:.2f}]"
             print(f"{m['strategy']:<12}{m['round']:>6}{m['cumulative_expert_labels']:>10}{m['success_rate']:>10.2f}{ci:>16}")
     print(f"plot: {png}")
+    if args.reeval > 0:
+        reevaluate(configs, metrics, args.reeval, args.out / f"reeval_{args.reeval}.jsonl")
+
+
+def reevaluate(configs, metrics, n: int, path: Path) -> None:
+    """Evaluate each round's checkpoint on `n` held-out seeds; print and write one JSON line per checkpoint."""
+    from lerobot_dagger.evaluate import evaluate
+    from lerobot_dagger.loop import eval_seeds
+
+    rows = []
+    print(f"re-evaluation on eval_seeds(seed, {n}), Wilson 95% intervals")
+    print(f"{'strategy':<12}{'round':>6}{'labels':>10}{'success':>10}{'95% CI':>16}")
+    for cfg, metrics_path in zip(configs, metrics):
+        progress = json.loads((cfg.output_dir / "progress.json").read_text())
+        for line in metrics_path.read_text().splitlines():
+            m = json.loads(line)
+            ev = evaluate(progress["checkpoints"][str(m["round"])], cfg.scene, eval_seeds(cfg.seed, n), progress=False)
+            row = {"strategy": m["strategy"], "round": m["round"], "cumulative_expert_labels": m["cumulative_expert_labels"],
+                   "successes": ev.successes, "episodes": ev.n_episodes, "success_rate": ev.success_rate,
+                   "ci_low": ev.ci_low, "ci_high": ev.ci_high}
+            rows.append(row)
+            ci = f"[{ev.ci_low:.2f}, {ev.ci_high:.2f}]"
+            print(f"{row['strategy']:<12}{row['round']:>6}{row['cumulative_expert_labels']:>10}{ev.success_rate:>10.2f}{ci:>16}")
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    print(f"re-evaluation: {path}")
 
 
 if __name__ == "__main__":

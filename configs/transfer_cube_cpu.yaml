@@ -12,6 +12,9 @@
 #   gripper (the joints' friction dead band holds it there) and never closes; open-loop chunks carry it through.
 #   60% was not reached.
 #   A cosine LR decay (below) vs the constant LR: 12/40 and 17/40 vs 15/40 and 7/40 (training seeds 0 and 1).
+#   Later (README table): the preset 17/40; 9000 steps 4/40; relative action chunks (train.relative_actions)
+#   10/40 (grasps 39/40, stalls carrying); DART demos (demos.execution_noise_std 0.02 white / 0.01 corr 0.9) 0/40
+#   and 6/40. Absolute targets and plain demos stay the preset.
 # Rounds 1..4 warm-start from the previous round and fine-tune 1500 steps on the aggregate.
 output_dir: outputs/transfer_cube_cpu
 task: transfer_cube

@@ -3,9 +3,10 @@
 Why: the experts label every state with a short step from the *current* pose, while absolute joint targets
 spread over tenths of a radian across demonstrations; in absolute targets a small fitting error is as large as
 that step, and a target inside a joint's friction dead band (frictionloss / kp, 0.04-0.075 rad at shoulder and
-elbow here) leaves the arm resting short of its goal. Chunks relative to the state they start from are ~3x
-tighter (per joint std), so the same normalized error is that much smaller in radians, and along a chunk the
-targets still move away from a resting arm as the expert's did.
+elbow here) leaves the arm resting short of its goal. Chunks relative to the state they start from are tighter
+(per-joint std 1.6-4x smaller on the transfer cube's picking arm, chunk 20), so the same normalized error is that
+much smaller in radians, and along a chunk the targets still move away from a resting arm as the expert's did.
+Measured (README): it makes grasps reliable but not the whole task; off by default.
 
 Convention (openpi's and LeRobot's `RelativeActionsProcessorStep`): every action of a chunk predicted at step t
 is relative to `observation.state[t]` on the non-gripper dimensions (gripper commands are open/close levels and
