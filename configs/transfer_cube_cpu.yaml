@@ -14,7 +14,11 @@
 #   A cosine LR decay (below) vs the constant LR: 12/40 and 17/40 vs 15/40 and 7/40 (training seeds 0 and 1).
 #   Later (README table): the preset 17/40; 9000 steps 4/40; relative action chunks (train.relative_actions)
 #   10/40 (grasps 39/40, stalls carrying); DART demos (demos.execution_noise_std 0.02 white / 0.01 corr 0.9) 0/40
-#   and 6/40. Absolute targets and plain demos stay the preset.
+#   and 6/40; relative chunks on break_friction demos 7/40.
+# The preset is the configuration in which the loop was measured to beat BC per expert label (README,
+# `benchmarks/dagger_vs_bc.py --reeval 200`): relative action chunks and the expert's break_friction labels;
+# HG-DAgger after round 4 56% [50, 63] on 200 held-out seeds with 4884 labels, BC at most 31% [25, 38] (3319
+# labels; 7% at 10270). Its own BC on 50 demos is weaker than the absolute preset's (7/40 against 17/40).
 # Rounds 1..4 warm-start from the previous round and fine-tune 1500 steps on the aggregate.
 output_dir: outputs/transfer_cube_cpu
 task: transfer_cube
@@ -25,6 +29,9 @@ rounds: 4
 episodes_per_round: 10
 eval_episodes: 40
 seed: 0
+expert:
+  # Labels that push friction-stalled shoulder / elbow joints a full dead band (DAgger labels at stalled states).
+  break_friction: true
 policy:
   type: act
   dim_model: 128
@@ -64,6 +71,8 @@ train:
     peak_lr: 0.001
     decay_lr: 1.0e-05
   warm_start_steps: 1500
+  # ACT on action chunks relative to the state each starts from (grippers absolute).
+  relative_actions: true
   log_freq: 200
   view:
     mode: weighted
