@@ -18,7 +18,8 @@
 # The preset is the configuration in which the loop was measured to beat BC per expert label (README,
 # `benchmarks/dagger_vs_bc.py --reeval 200`): relative action chunks and the expert's break_friction labels;
 # HG-DAgger after round 4 56% [50, 63] on 200 held-out seeds with 4884 labels, BC at most 31% [25, 38] (3319
-# labels; 7% at 10270). Its own BC on 50 demos is weaker than the absolute preset's (7/40 against 17/40).
+# labels; 7% at 10270); with seed 1, 35% [29, 42] (5349 labels) against BC's best 26% [20, 32] (10357 labels).
+# Its own BC on 50 demos is weaker than the absolute preset's (7/40 against 17/40).
 # Rounds 1..4 warm-start from the previous round and fine-tune 1500 steps on the aggregate.
 output_dir: outputs/transfer_cube_cpu
 task: transfer_cube
