@@ -50,7 +50,6 @@ def main() -> int:
 
     from lerobot_dagger.evaluate import evaluate
     from lerobot_dagger.loop import collect_round, collection_seed, eval_seeds, load_config
-    from lerobot_dagger.strategies import BCConfig
     from lerobot_dagger.training import TrainingViewConfig, train_policy
 
     torch.set_num_threads(args.threads)

@@ -28,6 +28,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
 from lerobot_dagger.errors import DatasetMismatchError
 
 __all__ = [
@@ -41,10 +42,8 @@ __all__ = [
 
 #: Action names containing one of these stay absolute.
 EXCLUDE_JOINTS = ("gripper",)
-_RELATIVE_STEP = "relative_actions_processor"
 _ACTION = "action"
 _STATE = "observation.state"
-_ABSOLUTE_STEP = "absolute_actions_processor"
 
 
 def _relative_step(action_names: Sequence[str]):
@@ -108,13 +107,12 @@ def add_relative_steps(preprocessor, postprocessor, action_names: Sequence[str])
 
 
 def checkpoint_uses_relative_actions(checkpoint: str | Path) -> bool:
-    """Whether a saved `pretrained_model/` folder's postprocessor adds the state back (reads its JSON only)."""
-    import json
+    """Whether a saved `pretrained_model/` folder's processors hold the pair (`has_relative_steps` on them)."""
+    from lerobot.processor import PolicyProcessorPipeline
+    from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 
-    from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME
-
-    path = Path(checkpoint) / f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json"
-    if not path.is_file():
-        return False
-    steps = json.loads(path.read_text()).get("steps", [])
-    return any(s.get("registry_name") == _ABSOLUTE_STEP and s.get("config", {}).get("enabled") for s in steps)
+    pipelines = [
+        PolicyProcessorPipeline.from_pretrained(str(checkpoint), config_filename=f"{name}.json")
+        for name in (POLICY_PREPROCESSOR_DEFAULT_NAME, POLICY_POSTPROCESSOR_DEFAULT_NAME)
+    ]
+    return has_relative_steps(*pipelines)

@@ -335,7 +335,6 @@ class TrainingView(torch.utils.data.Dataset):
 
         self.base = base
         self.config = config or TrainingViewConfig()
-        self.relative_actions = relative_actions
         hf = base.hf_dataset
         n = len(hf)
         self._n = n

@@ -55,8 +55,7 @@ _DEMO = Decision(source=ControlSource.EXPERT, labeled=True)
 class BCStrategy(Strategy):
     def reset(self, rng):
         self._rng = rng
-        self._noise = np.zeros(len(ARM_JOINT_DIMS))
-        self._started = False
+        self._noise = None  # the disturbance of the previous step (None: none yet)
 
     def decide(self, policy_action, expert_action):
         return _DEMO
@@ -65,10 +64,9 @@ class BCStrategy(Strategy):
         std, corr = self.config.execution_noise_std, self.config.execution_noise_corr
         if std == 0:
             return expert_action
-        draw = self._rng.normal(0.0, std, size=self._noise.shape)
+        draw = self._rng.normal(0.0, std, size=len(ARM_JOINT_DIMS))
         # Stationary AR(1): the first draw already has the stationary std.
-        self._noise = corr * self._noise + math.sqrt(1 - corr**2) * draw if self._started else draw
-        self._started = True
+        self._noise = draw if self._noise is None else corr * self._noise + math.sqrt(1 - corr**2) * draw
         executed = np.array(expert_action, dtype=np.float64)
         executed[ARM_JOINT_DIMS] += self._noise
         return executed.astype(np.asarray(expert_action).dtype)
