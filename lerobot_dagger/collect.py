@@ -54,6 +54,11 @@ class SceneConfig:
     observation_width: int = 640
     # control steps per episode (50 Hz)
     episode_length: int = 400
+    # Collection only: control steps recorded after the first success (the env terminates there). Without them a
+    # demo ends at the first touch of the handover, so the closing of the receiving gripper is labelled on a
+    # frame or two and a learner never learns to close it; gym-aloha's scripted demos run the full episode.
+    # Evaluation always stops at the first success. Never past episode_length.
+    post_success_steps: int = 50
 
     @property
     def scene(self) -> SceneConfig:
@@ -74,6 +79,8 @@ class SceneConfig:
             raise ConfigError(f"Unknown camera(s) {unknown}; expected a subset of {list(CAMERAS)}")
         if self.episode_length < 1:
             raise ConfigError(f"episode_length must be >= 1, got {self.episode_length}")
+        if self.post_success_steps < 0:
+            raise ConfigError(f"post_success_steps must be >= 0, got {self.post_success_steps}")
 
     def make_env(self):
         from lerobot_dagger.envs import make_env
@@ -210,8 +217,12 @@ def run_episode(
     policy: PolicyRunner | None = None,
     features: dict[str, dict] | None = None,
     on_frame=None,
+    post_success_steps: int = 0,
 ) -> EpisodeResult:
     """Roll out one episode from `env.reset(seed=seed)`.
+
+    The episode ends at truncation (the env's time limit), or `post_success_steps` steps after the first success
+    (0: at it), whatever the task state in between; `EpisodeResult.success` says whether success was reached.
 
     Args:
         strategy: decides each step; None runs the learner alone (evaluation: no expert queries).
@@ -219,6 +230,7 @@ def run_episode(
         policy: the learner (needed unless the strategy is pure demonstration).
         features: recorder features; when given, each step's frame is kept in `EpisodeResult.frames`.
         on_frame: optional callback `(frame, step)` (live view), called with each recorded frame.
+        post_success_steps: steps to go on after the first success (see `SceneConfig.post_success_steps`).
     """
     rng = np.random.default_rng(seed)
     obs, info = env.reset(seed=seed)
@@ -229,6 +241,7 @@ def run_episode(
         policy.reset()
     uses_policy = policy is not None and (strategy is None or strategy.config.needs_policy)
     frames, success, stage, t = [], False, 0, 0
+    success_step = None
     expert_in_control = None
     sim = env.unwrapped
     while True:
@@ -248,7 +261,7 @@ def run_episode(
             if on_frame is not None:
                 on_frame(frame, t)
         try:
-            obs, _, terminated, truncated, info = env.step(executed)
+            obs, _, _terminated, truncated, info = env.step(executed)
         except SimulationUnstableError as err:
             # Keep the frames up to and including the step that broke the physics (its observation and label are
             # valid); the episode is a failure, not a crash of the round.
@@ -256,8 +269,10 @@ def run_episode(
             return EpisodeResult(seed=seed, success=False, length=t + 1, frames=frames, max_reward_stage=stage, unstable=True)
         t += 1
         stage = max(stage, int(info["reward_stage"]))
-        success = success or bool(info["is_success"])
-        if terminated or truncated:
+        if success_step is None and info["is_success"]:
+            success, success_step = True, t
+        # The env terminates on success (`_terminated`); past the first success only the post-success budget counts.
+        if truncated or (success_step is not None and t - success_step >= post_success_steps):
             break
     return EpisodeResult(seed=seed, success=success, length=t, frames=frames, max_reward_stage=stage)
 
@@ -290,9 +305,12 @@ class _Worker:
             raise ConfigError(f"strategy {getattr(spec.strategy, 'type', 'eval')!r} needs a policy checkpoint, got None")
         self.policy = PolicyRunner(spec.checkpoint, spec.device) if needs_policy else None
 
-    def run(self, seed: int) -> EpisodeResult:
+    def run(self, seed: int, on_frame=None) -> EpisodeResult:
+        # Collection goes on past the first success; evaluation (no strategy) stops there.
+        post = self.spec.scene.post_success_steps if self.strategy is not None else 0
         return run_episode(
-            self.env, seed, strategy=self.strategy, expert=self.expert, policy=self.policy, features=self.spec.features
+            self.env, seed, strategy=self.strategy, expert=self.expert, policy=self.policy, features=self.spec.features,
+            on_frame=on_frame, post_success_steps=post,
         )
 
 
@@ -324,10 +342,7 @@ def iter_episodes(spec: RolloutSpec, seeds: Sequence[int], num_envs: int = 1, on
     if num_envs == 1 or len(seeds) <= 1:
         worker = _Worker(spec)
         for seed in seeds:
-            yield run_episode(
-                worker.env, seed, strategy=worker.strategy, expert=worker.expert, policy=worker.policy,
-                features=spec.features, on_frame=on_frame,
-            )
+            yield worker.run(seed, on_frame=on_frame)
         return
     context = multiprocessing.get_context("spawn")  # torch and MuJoCo GL contexts do not survive fork
     with concurrent.futures.ProcessPoolExecutor(

@@ -305,3 +305,34 @@ def test_stock_lerobot_eval_runs_our_env_and_checkpoints(tiny_run, tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
+
+
+def test_collection_goes_on_after_success_and_evaluation_stops_there():
+    """Demos record `post_success_steps` past the first success (the handover's closing grip gets labels);
+    the same episode without that budget ends at the success step; never past episode_length."""
+    from lerobot_dagger.strategies import BCConfig, make_strategy
+
+    features = schema.observation_features(7) | schema.dagger_features()
+    expert = ExpertSpec().make("transfer_cube")
+
+    def demo(post, episode_length=400):
+        env = SceneConfig(episode_length=episode_length).make_env()
+        return run_episode(env, 0, strategy=make_strategy(BCConfig(), 0), expert=expert, features=features,
+                           post_success_steps=post)
+
+    at_success, after = demo(0), demo(7)
+    assert at_success.success and after.success
+    assert after.length == at_success.length + 7 == len(after.frames)
+    for a, b in zip(at_success.frames, after.frames, strict=False):  # the same episode up to the success
+        np.testing.assert_array_equal(a[schema.ACTION], b[schema.ACTION])
+    # The frames after the success are expert labels with the receiving (left) gripper closed on the cube.
+    assert all(f[schema.EXPERT_LABELED][0] for f in after.frames)
+    assert all(f[schema.ACTION][6] < 0.5 for f in after.frames[at_success.length:])
+    clipped = demo(1000, episode_length=at_success.length + 3)
+    assert clipped.success and clipped.length == at_success.length + 3
+    # Through the collection / evaluation workers: collection uses the scene's budget, evaluation stops at success.
+    scene = SceneConfig(post_success_steps=5)
+    (collected,) = iter_episodes(RolloutSpec(scene=scene, strategy=BCConfig(), features=features), [0])
+    assert collected.length == at_success.length + 5
+    with pytest.raises(ConfigError, match="post_success_steps"):
+        SceneConfig(post_success_steps=-1).validate_scene()
