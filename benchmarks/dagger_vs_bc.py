@@ -8,9 +8,12 @@ interval, and writes one comparison plot.
 
 With `--reeval N`, every round's checkpoint of every strategy is evaluated again on N held-out seeds
 (`eval_seeds(seed, N)`, disjoint from all collection seeds; the run's own evaluation used the first
-`eval_episodes` of them), printed with Wilson 95% intervals and written to `<out>/reeval_<N>.jsonl`: 40 episodes
-give intervals of about ±15 points, 200 about ±7. Finished runs are not repeated (they resume as complete), so
-`--reeval` can follow a comparison already on disk.
+`eval_episodes` of them), printed with Wilson 95% intervals, written to `<out>/reeval_<N>.jsonl` and plotted
+as `<out>/dagger_vs_bc_reeval_<N>.png` (the runs' metrics with these successes): 40 episodes give intervals of
+about ±15 points, 200 about ±7. Finished runs are not repeated (they resume as complete), nor are re-evaluations
+already in `<out>/reeval_<N>.jsonl` (same strategy, round and label count), so `--reeval` can follow a
+comparison already on disk, and strategies run as separate processes (`--strategies bc` etc., same `--out`)
+can be joined by one more call with all of them.
 
 Usage:
     python benchmarks/dagger_vs_bc.py --config_path configs/transfer_cube_cpu.yaml \
@@ -67,30 +70,45 @@ def main() -> None:
             print(f"{m['strategy']:<12}{m['round']:>6}{m['cumulative_expert_labels']:>10}{m['success_rate']:>10.2f}{ci:>16}")
     print(f"plot: {png}")
     if args.reeval > 0:
-        reevaluate(configs, metrics, args.reeval, args.out / f"reeval_{args.reeval}.jsonl")
+        reevaluate(configs, metrics, args.reeval, args.out / f"reeval_{args.reeval}.jsonl",
+                   title=f"{args.config_path.name}: success on {args.reeval} held-out seeds vs expert labels")
 
 
-def reevaluate(configs, metrics, n: int, path: Path) -> None:
-    """Evaluate each round's checkpoint on `n` held-out seeds; print and write one JSON line per checkpoint."""
+def reevaluate(configs, metrics, n: int, path: Path, *, title: str) -> None:
+    """Evaluate each round's checkpoint on `n` held-out seeds; print and write one JSON line per checkpoint, and
+    plot the runs' metrics with these success rates (`<path's folder>/dagger_vs_bc_reeval_<n>.png`)."""
     from lerobot_dagger.evaluate import evaluate
     from lerobot_dagger.loop import eval_seeds
+    from lerobot_dagger.plots import plot_runs
 
-    rows = []
+    def key(row: dict) -> tuple:
+        return row["strategy"], row["round"], row["cumulative_expert_labels"]
+
+    done = {key(r): r for r in map(json.loads, path.read_text().splitlines())} if path.exists() else {}
+    rows, plotted = [], []
     print(f"re-evaluation on eval_seeds(seed, {n}), Wilson 95% intervals")
     print(f"{'strategy':<12}{'round':>6}{'labels':>10}{'success':>10}{'95% CI':>16}")
     for cfg, metrics_path in zip(configs, metrics):
         progress = json.loads((cfg.output_dir / "progress.json").read_text())
         for line in metrics_path.read_text().splitlines():
             m = json.loads(line)
-            ev = evaluate(progress["checkpoints"][str(m["round"])], cfg.scene, eval_seeds(cfg.seed, n), progress=False)
-            row = {"strategy": m["strategy"], "round": m["round"], "cumulative_expert_labels": m["cumulative_expert_labels"],
-                   "successes": ev.successes, "episodes": ev.n_episodes, "success_rate": ev.success_rate,
-                   "ci_low": ev.ci_low, "ci_high": ev.ci_high}
+            row = done.get(key(m))
+            if row is None:
+                ev = evaluate(progress["checkpoints"][str(m["round"])], cfg.scene, eval_seeds(cfg.seed, n), progress=False)
+                row = {"strategy": m["strategy"], "round": m["round"], "cumulative_expert_labels": m["cumulative_expert_labels"],
+                       "successes": ev.successes, "episodes": ev.n_episodes, "success_rate": ev.success_rate,
+                       "ci_low": ev.ci_low, "ci_high": ev.ci_high}
             rows.append(row)
-            ci = f"[{ev.ci_low:.2f}, {ev.ci_high:.2f}]"
-            print(f"{row['strategy']:<12}{row['round']:>6}{row['cumulative_expert_labels']:>10}{ev.success_rate:>10.2f}{ci:>16}")
+            plotted.append(m | {"success_rate": row["success_rate"], "success_ci_low": row["ci_low"],
+                                "success_ci_high": row["ci_high"], "n_eval_episodes": row["episodes"],
+                                "eval_successes": row["successes"]})
+            ci = f"[{row['ci_low']:.2f}, {row['ci_high']:.2f}]"
+            print(f"{row['strategy']:<12}{row['round']:>6}{row['cumulative_expert_labels']:>10}{row['success_rate']:>10.2f}{ci:>16}")
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    print(f"re-evaluation: {path}")
+    as_metrics = path.with_name(f"reeval_{n}_metrics.jsonl")
+    as_metrics.write_text("".join(json.dumps(r) + "\n" for r in plotted))
+    png = plot_runs([as_metrics], path.with_name(f"dagger_vs_bc_reeval_{n}.png"), title=title)
+    print(f"re-evaluation: {path}; plot: {png}")
 
 
 if __name__ == "__main__":
