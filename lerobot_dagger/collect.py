@@ -187,7 +187,8 @@ class EpisodeResult:
     length: int
     frames: list[dict] = field(default_factory=list, repr=False)
     max_reward_stage: int = 0
-    #: The simulation diverged (e.g. a learner commanded violent jumps): the episode ended at that step, a failure.
+    #: The simulation diverged (e.g. a learner commanded violent jumps): the episode ended at that step (a failure
+    #: unless it had already succeeded, during post-success steps).
     unstable: bool = False
 
 
@@ -264,9 +265,9 @@ def run_episode(
             obs, _, _terminated, truncated, info = env.step(executed)
         except SimulationUnstableError as err:
             # Keep the frames up to and including the step that broke the physics (its observation and label are
-            # valid); the episode is a failure, not a crash of the round.
+            # valid); the episode ends there, not the round (a success reached before the post-success steps stays).
             logger.warning("episode seed %d ended early: %s", seed, err)
-            return EpisodeResult(seed=seed, success=False, length=t + 1, frames=frames, max_reward_stage=stage, unstable=True)
+            return EpisodeResult(seed=seed, success=success, length=t + 1, frames=frames, max_reward_stage=stage, unstable=True)
         t += 1
         stage = max(stage, int(info["reward_stage"]))
         if success_step is None and info["is_success"]:
