@@ -40,6 +40,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest on a shared 2-core machine)")
     parser.add_argument("--reeval", type=int, default=0, metavar="N",
                         help="evaluate every round's checkpoint again on N held-out seeds (0: no)")
+    parser.add_argument("--reeval_envs", type=int, default=1,
+                        help="processes for the re-evaluation's episodes (results do not depend on it)")
     args = parser.parse_args()
 
     import torch
@@ -70,11 +72,11 @@ def main() -> None:
             print(f"{m['strategy']:<12}{m['round']:>6}{m['cumulative_expert_labels']:>10}{m['success_rate']:>10.2f}{ci:>16}")
     print(f"plot: {png}")
     if args.reeval > 0:
-        reevaluate(configs, metrics, args.reeval, args.out / f"reeval_{args.reeval}.jsonl",
+        reevaluate(configs, metrics, args.reeval, args.out / f"reeval_{args.reeval}.jsonl", num_envs=args.reeval_envs,
                    title=f"{args.config_path.name}: success on {args.reeval} held-out seeds vs expert labels")
 
 
-def reevaluate(configs, metrics, n: int, path: Path, *, title: str) -> None:
+def reevaluate(configs, metrics, n: int, path: Path, *, title: str, num_envs: int = 1) -> None:
     """Evaluate each round's checkpoint on `n` held-out seeds; print and write one JSON line per checkpoint, and
     plot the runs' metrics with these success rates (`<path's folder>/dagger_vs_bc_reeval_<n>.png`)."""
     from lerobot_dagger.evaluate import evaluate
@@ -94,7 +96,8 @@ def reevaluate(configs, metrics, n: int, path: Path, *, title: str) -> None:
             m = json.loads(line)
             row = done.get(key(m))
             if row is None:
-                ev = evaluate(progress["checkpoints"][str(m["round"])], cfg.scene, eval_seeds(cfg.seed, n), progress=False)
+                ev = evaluate(progress["checkpoints"][str(m["round"])], cfg.scene, eval_seeds(cfg.seed, n), num_envs=num_envs,
+                              progress=False)
                 row = {"strategy": m["strategy"], "round": m["round"], "cumulative_expert_labels": m["cumulative_expert_labels"],
                        "successes": ev.successes, "episodes": ev.n_episodes, "success_rate": ev.success_rate,
                        "ci_low": ev.ci_low, "ci_high": ev.ci_high}
