@@ -17,7 +17,7 @@ can be joined by one more call with all of them.
 
 Usage:
     python benchmarks/dagger_vs_bc.py --config_path configs/transfer_cube_cpu.yaml \
-        --strategies bc hg_dagger dagger --out outputs/compare [--threads 1] [--overrides=--rounds=2 ...] [--reeval 200]
+        --strategies bc hg_dagger dagger --out outputs/compare [--threads 1] [--overrides=--rounds=2 ...] [--reeval 200 --reeval_envs 2]
 """
 
 from __future__ import annotations
