@@ -8,8 +8,8 @@ interval, and writes one comparison plot.
 
 With `--reeval N`, every round's checkpoint of every strategy is evaluated again on N held-out seeds
 (`eval_seeds(seed, N)`, disjoint from all collection seeds; the run's own evaluation used the first
-`eval_episodes` of them), printed with Wilson 95% intervals, written to `<out>/reeval_<N>.jsonl` and plotted
-as `<out>/dagger_vs_bc_reeval_<N>.png` (the runs' metrics with these successes): 40 episodes give intervals of
+`eval_episodes` of them), printed with Wilson 95% intervals, written to `<out>/reeval_<N>.jsonl` (the runs'
+metrics rows with these successes) and plotted as `<out>/dagger_vs_bc_reeval_<N>.png`: 40 episodes give intervals of
 about ±15 points, 200 about ±7. Finished runs are not repeated (they resume as complete), nor are re-evaluations
 already in `<out>/reeval_<N>.jsonl` (same strategy, round and label count), so `--reeval` can follow a
 comparison already on disk, and strategies run as separate processes (`--strategies bc` etc., same `--out`)
@@ -77,8 +77,9 @@ def main() -> None:
 
 
 def reevaluate(configs, metrics, n: int, path: Path, *, title: str, num_envs: int = 1) -> None:
-    """Evaluate each round's checkpoint on `n` held-out seeds; print and write one JSON line per checkpoint, and
-    plot the runs' metrics with these success rates (`<path's folder>/dagger_vs_bc_reeval_<n>.png`)."""
+    """Evaluate each round's checkpoint on `n` held-out seeds; write the runs' metrics rows with these success
+    fields (`EvalResult.as_dict()`) to `path`, print them and plot them (`<path's folder>/dagger_vs_bc_reeval_<n>.png`).
+    Rows already in `path` for the same strategy, round and label count are reused."""
     from lerobot_dagger.evaluate import evaluate
     from lerobot_dagger.loop import eval_seeds
     from lerobot_dagger.plots import plot_runs
@@ -87,7 +88,7 @@ def reevaluate(configs, metrics, n: int, path: Path, *, title: str, num_envs: in
         return row["strategy"], row["round"], row["cumulative_expert_labels"]
 
     done = {key(r): r for r in map(json.loads, path.read_text().splitlines())} if path.exists() else {}
-    rows, plotted = [], []
+    rows = []
     print(f"re-evaluation on eval_seeds(seed, {n}), Wilson 95% intervals")
     print(f"{'strategy':<12}{'round':>6}{'labels':>10}{'success':>10}{'95% CI':>16}")
     for cfg, metrics_path in zip(configs, metrics):
@@ -96,23 +97,15 @@ def reevaluate(configs, metrics, n: int, path: Path, *, title: str, num_envs: in
             m = json.loads(line)
             row = done.get(key(m))
             if row is None:
-                ev = evaluate(progress["checkpoints"][str(m["round"])], cfg.scene, eval_seeds(cfg.seed, n), num_envs=num_envs,
-                              progress=False)
-                row = {"strategy": m["strategy"], "round": m["round"], "cumulative_expert_labels": m["cumulative_expert_labels"],
-                       "successes": ev.successes, "episodes": ev.n_episodes, "success_rate": ev.success_rate,
-                       "ci_low": ev.ci_low, "ci_high": ev.ci_high}
+                ev = evaluate(progress["checkpoints"][str(m["round"])], cfg.scene, eval_seeds(cfg.seed, n),
+                              num_envs=num_envs, progress=False)
+                row = m | ev.as_dict()
             rows.append(row)
-            plotted.append(m | {"success_rate": row["success_rate"], "success_ci_low": row["ci_low"],
-                                "success_ci_high": row["ci_high"], "n_eval_episodes": row["episodes"],
-                                "eval_successes": row["successes"]})
-            ci = f"[{row['ci_low']:.2f}, {row['ci_high']:.2f}]"
+            ci = f"[{row['success_ci_low']:.2f}, {row['success_ci_high']:.2f}]"
             print(f"{row['strategy']:<12}{row['round']:>6}{row['cumulative_expert_labels']:>10}{row['success_rate']:>10.2f}{ci:>16}")
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    as_metrics = path.with_name(f"reeval_{n}_metrics.jsonl")
-    as_metrics.write_text("".join(json.dumps(r) + "\n" for r in plotted))
-    png = plot_runs([as_metrics], path.with_name(f"dagger_vs_bc_reeval_{n}.png"), title=title)
+    png = plot_runs([path], path.with_name(f"dagger_vs_bc_reeval_{n}.png"), title=title)
     print(f"re-evaluation: {path}; plot: {png}")
-
 
 if __name__ == "__main__":
     main()

@@ -241,8 +241,8 @@ def run_episode(
     if policy is not None:
         policy.reset()
     uses_policy = policy is not None and (strategy is None or strategy.config.needs_policy)
-    frames, success, stage, t = [], False, 0, 0
-    success_step = None
+    frames, stage, t = [], 0, 0
+    success_step = None  # step count at the first success
     expert_in_control = None
     sim = env.unwrapped
     while True:
@@ -267,15 +267,16 @@ def run_episode(
             # Keep the frames up to and including the step that broke the physics (its observation and label are
             # valid); the episode ends there, not the round (a success reached before the post-success steps stays).
             logger.warning("episode seed %d ended early: %s", seed, err)
-            return EpisodeResult(seed=seed, success=success, length=t + 1, frames=frames, max_reward_stage=stage, unstable=True)
+            return EpisodeResult(seed=seed, success=success_step is not None, length=t + 1, frames=frames,
+                                 max_reward_stage=stage, unstable=True)
         t += 1
         stage = max(stage, int(info["reward_stage"]))
         if success_step is None and info["is_success"]:
-            success, success_step = True, t
+            success_step = t
         # The env terminates on success (`_terminated`); past the first success only the post-success budget counts.
         if truncated or (success_step is not None and t - success_step >= post_success_steps):
             break
-    return EpisodeResult(seed=seed, success=success, length=t, frames=frames, max_reward_stage=stage)
+    return EpisodeResult(seed=seed, success=success_step is not None, length=t, frames=frames, max_reward_stage=stage)
 
 
 @dataclass(frozen=True)

@@ -307,9 +307,10 @@ def test_stock_lerobot_eval_runs_our_env_and_checkpoints(tiny_run, tmp_path):
     assert info["overall"]["n_episodes"] == 1
 
 
-def test_collection_goes_on_after_success_and_evaluation_stops_there():
+def test_collection_goes_on_after_success():
     """Demos record `post_success_steps` past the first success (the handover's closing grip gets labels);
-    the same episode without that budget ends at the success step; never past episode_length."""
+    the same episode without that budget ends at the success step; never past episode_length. (Evaluation, which
+    runs no strategy, passes no budget: see `_Worker.run`.)"""
     from lerobot_dagger.strategies import BCConfig, make_strategy
 
     features = schema.observation_features(7) | schema.dagger_features()
@@ -330,7 +331,7 @@ def test_collection_goes_on_after_success_and_evaluation_stops_there():
     assert all(f[schema.ACTION][6] < 0.5 for f in after.frames[at_success.length:])
     clipped = demo(1000, episode_length=at_success.length + 3)
     assert clipped.success and clipped.length == at_success.length + 3
-    # Through the collection / evaluation workers: collection uses the scene's budget, evaluation stops at success.
+    # Through the collection worker: it uses the scene's budget.
     scene = SceneConfig(post_success_steps=5)
     (collected,) = iter_episodes(RolloutSpec(scene=scene, strategy=BCConfig(), features=features), [0])
     assert collected.length == at_success.length + 5
