@@ -46,11 +46,15 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = ap.parse_args()
 
+    import dataclasses
+
     import torch
 
+    from lerobot_dagger.collection import collect_round, collection_seed
+    from lerobot_dagger.config import EvalSettings, TrainingViewConfig
     from lerobot_dagger.evaluate import evaluate
-    from lerobot_dagger.loop import collect_round, collection_seed, eval_seeds, load_config
-    from lerobot_dagger.training import TrainingViewConfig, train_policy
+    from lerobot_dagger.loop import load_config
+    from lerobot_dagger.training import train_policy
 
     torch.set_num_threads(args.threads)
     cfg = load_config(Path(args.config_path), args.overrides)
@@ -59,37 +63,61 @@ def main() -> int:
     demos = work / "demos"
     seeds = [collection_seed(cfg.seed, 0, i) for i in range(args.demos)]
     t0 = time.perf_counter()
-    counts = collect_round(demos, scene=cfg.scene, strategy=cfg.demos, round_index=0, seeds=seeds, checkpoint=None,
-                           expert=cfg.expert, features=cfg.features(), use_videos=cfg.use_videos,
-                           repo_id="local/bc_baseline_demos")
+    counts = collect_round(demos, scene=cfg.scene, collection=cfg.collection, strategy=cfg.demos, round_index=0,
+                           seeds=seeds, checkpoint=None, repo_id="local/bc_baseline_demos")
     record_s = time.perf_counter() - t0
 
     p = cfg.policy
-    keys = ("type", "dim_model", "dim_feedforward", "n_heads", "n_encoder_layers", "n_decoder_layers", "chunk_size",
-            "n_action_steps", "temporal_ensemble_coeff", "kl_weight", "dropout", "optimizer_lr", "optimizer_weight_decay")
-    settings = {k: getattr(p, k) for k in keys if hasattr(p, k)}
-    print(f"preset {args.config_path}: task={cfg.task} obs={cfg.obs_type} policy={json.dumps(settings)}")
+    keys = (
+        "type",
+        "dim_model",
+        "dim_feedforward",
+        "n_heads",
+        "n_encoder_layers",
+        "n_decoder_layers",
+        "chunk_size",
+        "n_action_steps",
+        "temporal_ensemble_coeff",
+        "kl_weight",
+        "dropout",
+        "optimizer_lr",
+        "optimizer_weight_decay",
+    )
+    policy_fields = {k: getattr(p, k) for k in keys if hasattr(p, k)}
+    print(
+        f"preset {args.config_path}: task={cfg.scene.task} obs={cfg.scene.obs_type} policy={json.dumps(policy_fields)}"
+    )
     sched = None if cfg.train.scheduler is None else cfg.train.scheduler.type
-    print(f"train: steps={steps} batch_size={cfg.train.batch_size} scheduler={sched} "
-          f"relative_actions={cfg.train.relative_actions} seed={cfg.seed} view=all threads={args.threads} "
-          f"overrides={args.overrides}")
+    print(
+        f"train: steps={steps} batch_size={cfg.train.batch_size} scheduler={sched} "
+        f"relative_actions={cfg.train.relative_actions} seed={cfg.seed} view=all threads={args.threads} "
+        f"overrides={args.overrides}"
+    )
     print(f"demos: {cfg.demos.params()}")
-    print(f"demos: {args.demos} recorded/reused in {record_s:.0f}s -> {demos}; counts of this call: {json.dumps(counts)}")
+    print(
+        f"demos: {args.demos} recorded/reused in {record_s:.0f}s -> {demos}; counts of this call: {json.dumps(counts)}"
+    )
 
     # A fresh folder per call: two runs started in the same second must not share (and overwrite) a checkpoint.
     out = Path(tempfile.mkdtemp(prefix="train_", dir=work)) / "run"
-    res = train_policy(demos, repo_id="local/bc_baseline_demos", policy=p, output_dir=out, steps=steps,
-                       batch_size=cfg.train.batch_size, view=TrainingViewConfig(mode="all"), seed=cfg.seed,
-                       num_workers=cfg.train.num_workers, log_freq=cfg.train.log_freq,
-                       scheduler=cfg.train.scheduler, relative_actions=cfg.train.relative_actions)
-    print(f"trained {res.steps} steps on {res.num_frames} frames in {res.seconds:.0f}s "
-          f"({res.steps / res.seconds:.2f} steps/s, whole train() call), final loss {res.final_loss:.4f}")
+    settings = dataclasses.replace(cfg.train, view=TrainingViewConfig(mode="all"))
+    res = train_policy(
+        demos, repo_id="local/bc_baseline_demos", policy=p, output_dir=out, settings=settings, seed=cfg.seed
+    )
+    print(
+        f"trained {res.steps} steps on {res.num_frames} frames in {res.seconds:.0f}s "
+        f"({res.steps / res.seconds:.2f} steps/s, whole train() call), final loss {res.final_loss:.4f}"
+    )
 
     t0 = time.perf_counter()
-    ev = evaluate(str(res.checkpoint_dir), cfg.scene, eval_seeds(cfg.seed, args.eval_episodes), progress=False)
-    print(f"eval: {ev.successes}/{ev.n_episodes} = {ev.success_rate:.1%} success, Wilson 95% "
-          f"[{ev.ci_low:.1%}, {ev.ci_high:.1%}], mean max reward stage {ev.mean_max_reward_stage:.2f}, "
-          f"held-out seeds eval_seeds({cfg.seed}, {args.eval_episodes}), {time.perf_counter() - t0:.0f}s")
+    ev = evaluate(
+        str(res.checkpoint_dir), cfg.scene, EvalSettings(episodes=args.eval_episodes), seed=cfg.seed, progress=False
+    )
+    print(
+        f"eval: {ev.successes}/{ev.n_episodes} = {ev.success_rate:.1%} success, Wilson 95% "
+        f"[{ev.ci_low:.1%}, {ev.ci_high:.1%}], mean max reward stage {ev.mean_max_reward_stage:.2f}, "
+        f"held-out seeds eval_seeds({cfg.seed}, {args.eval_episodes}), {time.perf_counter() - t0:.0f}s"
+    )
     print(f"checkpoint: {res.checkpoint_dir}")
     return 0
 

@@ -17,7 +17,8 @@ can be joined by one more call with all of them.
 
 Usage:
     python benchmarks/dagger_vs_bc.py --config_path configs/transfer_cube_cpu.yaml \
-        --strategies bc hg_dagger dagger --out outputs/compare [--threads 1] [--overrides=--rounds=2 ...] [--reeval 200 --reeval_envs 2]
+        --strategies bc hg_dagger dagger --out outputs/compare [--threads 1] [--overrides=--rounds=2 ...] \
+        [--reeval 200 --reeval_envs 2]
 """
 
 from __future__ import annotations
@@ -35,13 +36,28 @@ def main() -> None:
     parser.add_argument("--config_path", type=Path, default=Path("configs/transfer_cube_cpu.yaml"))
     parser.add_argument("--strategies", nargs="+", default=["bc", "hg_dagger", "dagger"])
     parser.add_argument("--out", type=Path, default=Path("outputs/compare"))
-    parser.add_argument("--overrides", action="append", default=[],
-                        help="one extra draccus override per use, e.g. --overrides=--rounds=2 (the = keeps argparse off it)")
-    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest on a shared 2-core machine)")
-    parser.add_argument("--reeval", type=int, default=0, metavar="N",
-                        help="evaluate every round's checkpoint again on N held-out seeds (0: no)")
-    parser.add_argument("--reeval_envs", type=int, default=1,
-                        help="processes for the re-evaluation's episodes (results do not depend on it)")
+    parser.add_argument(
+        "--overrides",
+        action="append",
+        default=[],
+        help="one extra draccus override per use, e.g. --overrides=--rounds=2 (the = keeps argparse off it)",
+    )
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch intra-op threads (1 is fastest on a shared 2-core machine)"
+    )
+    parser.add_argument(
+        "--reeval",
+        type=int,
+        default=0,
+        metavar="N",
+        help="evaluate every round's checkpoint again on N held-out seeds (0: no)",
+    )
+    parser.add_argument(
+        "--reeval_envs",
+        type=int,
+        default=1,
+        help="processes for the re-evaluation's episodes (results do not depend on it)",
+    )
     args = parser.parse_args()
 
     import torch
@@ -62,26 +78,36 @@ def main() -> None:
     from lerobot_dagger.plots import plot_runs
 
     png = plot_runs(metrics, args.out / "dagger_vs_bc.png", title=f"{args.config_path.name}: success vs expert labels")
-    print(f"preset {args.config_path} overrides {args.overrides} torch threads {args.threads}; "
-          f"eval on held-out seeds, Wilson 95% intervals")
+    print(
+        f"preset {args.config_path} overrides {args.overrides} torch threads {args.threads}; "
+        f"eval on held-out seeds, Wilson 95% intervals"
+    )
     print(f"{'strategy':<12}{'round':>6}{'labels':>10}{'success':>10}{'95% CI':>16}")
     for path in metrics:
         for line in path.read_text().splitlines():
             m = json.loads(line)
             ci = f"[{m['success_ci_low']:.2f}, {m['success_ci_high']:.2f}]"
-            print(f"{m['strategy']:<12}{m['round']:>6}{m['cumulative_expert_labels']:>10}{m['success_rate']:>10.2f}{ci:>16}")
+            print(
+                f"{m['strategy']:<12}{m['round']:>6}{m['cumulative_expert_labels']:>10}{m['success_rate']:>10.2f}{ci:>16}"
+            )
     print(f"plot: {png}")
     if args.reeval > 0:
-        reevaluate(configs, metrics, args.reeval, args.out / f"reeval_{args.reeval}.jsonl", num_envs=args.reeval_envs,
-                   title=f"{args.config_path.name}: success on {args.reeval} held-out seeds vs expert labels")
+        reevaluate(
+            configs,
+            metrics,
+            args.reeval,
+            args.out / f"reeval_{args.reeval}.jsonl",
+            num_envs=args.reeval_envs,
+            title=f"{args.config_path.name}: success on {args.reeval} held-out seeds vs expert labels",
+        )
 
 
 def reevaluate(configs, metrics, n: int, path: Path, *, title: str, num_envs: int = 1) -> None:
     """Evaluate each round's checkpoint on `n` held-out seeds; write the runs' metrics rows with these success
     fields (`EvalResult.as_dict()`) to `path`, print them and plot them (`<path's folder>/dagger_vs_bc_reeval_<n>.png`).
     Rows already in `path` for the same strategy, round and label count are reused."""
+    from lerobot_dagger.config import EvalSettings
     from lerobot_dagger.evaluate import evaluate
-    from lerobot_dagger.loop import eval_seeds
     from lerobot_dagger.plots import plot_runs
 
     def key(row: dict) -> tuple:
@@ -97,15 +123,23 @@ def reevaluate(configs, metrics, n: int, path: Path, *, title: str, num_envs: in
             m = json.loads(line)
             row = done.get(key(m))
             if row is None:
-                ev = evaluate(progress["checkpoints"][str(m["round"])], cfg.scene, eval_seeds(cfg.seed, n),
-                              num_envs=num_envs, progress=False)
+                ev = evaluate(
+                    progress["checkpoints"][str(m["round"])],
+                    cfg.scene,
+                    EvalSettings(episodes=n, num_envs=num_envs),
+                    seed=cfg.seed,
+                    progress=False,
+                )
                 row = m | ev.as_dict()
             rows.append(row)
             ci = f"[{row['success_ci_low']:.2f}, {row['success_ci_high']:.2f}]"
-            print(f"{row['strategy']:<12}{row['round']:>6}{row['cumulative_expert_labels']:>10}{row['success_rate']:>10.2f}{ci:>16}")
+            print(
+                f"{row['strategy']:<12}{row['round']:>6}{row['cumulative_expert_labels']:>10}{row['success_rate']:>10.2f}{ci:>16}"
+            )
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     png = plot_runs([path], path.with_name(f"dagger_vs_bc_reeval_{n}.png"), title=title)
     print(f"re-evaluation: {path}; plot: {png}")
+
 
 if __name__ == "__main__":
     main()

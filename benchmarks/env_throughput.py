@@ -25,7 +25,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 
-from lerobot_dagger.envs.aloha.env import AlohaEnv, action_to_ctrl
+from lerobot_dagger.envs import TASKS
+from lerobot_dagger.envs.aloha.env import AlohaEnv
+from lerobot_dagger.envs.aloha.robot import action_to_ctrl
 
 
 def sweep(n: int, start: np.ndarray, seed: int = 0) -> np.ndarray:
@@ -74,7 +76,7 @@ def measure(loop: str, task: str, n: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", default="transfer_cube", choices=["transfer_cube", "insertion"])
+    parser.add_argument("--task", default="transfer_cube", choices=list(TASKS))
     parser.add_argument("--pixel-steps", type=int, default=60)
     parser.add_argument("--state-steps", type=int, default=4000)
     args = parser.parse_args()
@@ -82,12 +84,20 @@ def main() -> None:
     # Each loop runs in a fresh process, one after the other: two OpenGL users in one process (dm_control's
     # renderer and MuJoCo's) interfere with each other's contexts and timings.
     ctx = multiprocessing.get_context("spawn")
-    loops = [("gym_aloha", args.pixel_steps), ("pixels", args.pixel_steps), ("state", args.state_steps), ("raw", args.state_steps)]
+    loops = [
+        ("gym_aloha", args.pixel_steps),
+        ("pixels", args.pixel_steps),
+        ("state", args.state_steps),
+        ("raw", args.state_steps),
+    ]
     with ctx.Pool(1) as pool:
         r = {loop: pool.apply(measure, (loop, args.task, n)) for loop, n in loops}
     r_ref, r_px, r_state, r_raw = r["gym_aloha"], r["pixels"], r["state"], r["raw"]
 
-    print(f"task={args.task}  cpu cores={os.cpu_count()}  MUJOCO_GL={os.environ.get('MUJOCO_GL')}  load average {os.getloadavg()[0]:.1f}")
+    print(
+        f"task={args.task}  cpu cores={os.cpu_count()}  MUJOCO_GL={os.environ.get('MUJOCO_GL')}  load average "
+            f"{os.getloadavg()[0]:.1f}"
+    )
     print(f"{'loop':<54}{'steps/s':>10}{'ms/step':>10}")
     rows = [
         ("gym-aloha pixels_agent_pos (renders top, angle, vis 480x640)", r_ref),
@@ -99,8 +109,10 @@ def main() -> None:
         print(f"{name:<54}{rr:>10.1f}{1000 / rr:>10.2f}")
     print(f"speed-up at the same observation vs gym-aloha: {r_px / r_ref:.1f}x (target >= 20x)")
     print(f"state loop / raw physics: {100 * r_state / r_raw:.0f}% (target >= 50%)")
-    print(f"({args.pixel_steps} pixel steps, {args.state_steps} state steps, the same seeded joint sweep; each loop in "
-          "its own process, one at a time, after one untimed warm-up step)")
+    print(
+        f"({args.pixel_steps} pixel steps, {args.state_steps} state steps, the same seeded joint sweep; each loop in "
+        "its own process, one at a time, after one untimed warm-up step)"
+    )
 
 
 if __name__ == "__main__":

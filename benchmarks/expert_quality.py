@@ -36,11 +36,9 @@ import mujoco
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_dagger.envs import EPISODE_LENGTH, make_env
-from lerobot_dagger.envs.aloha.experts import make_expert
-from lerobot_dagger.envs.aloha.tasks import START_ARM_POSE
+from lerobot_dagger.envs import EPISODE_LENGTH, TASKS, make_env, make_expert
+from lerobot_dagger.envs.aloha.robot import START_ARM_POSE
 
-TASKS = ("transfer_cube", "insertion")
 #: Perturbation settings (see the module docstring).
 NOISE_STD = 0.25
 RANDOM_TARGET_FRACTION = 0.3
@@ -128,7 +126,7 @@ def perturb(env, expert, seed: int) -> tuple[str, int]:
             _, _, _, _, info = env.step(np.clip(action, low, high))
     except RuntimeError:  # unstable physics (the env raises on bad qacc)
         return "unstable", steps
-    n_objects = 1 if u.task.name == "transfer_cube" else 2
+    n_objects = u.task.env_state_dim // 7  # one free-joint pose (7 values) per object
     if not objects_reachable(u.data.qpos, n_objects):
         return "out_of_reach", steps
     if physically_impossible(u.model, u.data):
@@ -142,7 +140,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, default=200, help="episodes per task and measurement")
     parser.add_argument("--seed0", type=int, default=0, help="first seed")
-    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     args = parser.parse_args()
     seeds = range(args.seed0, args.seed0 + args.seeds)
 
@@ -184,16 +182,24 @@ def main() -> None:
         rec_n = outcomes["ok"]
         unrecoverable = outcomes["unstable"] + outcomes["out_of_reach"] + outcomes["impossible"]
         print(f"== {task} ({n} seeds from {args.seed0})")
-        print(f"  success from reset:   {sum(reset_ok)}/{n} = {100 * np.mean(reset_ok):.1f}%  failed seeds: {failed_reset}")
+        print(f"  success from reset:   {sum(reset_ok)}/{n} = {100 * np.mean(reset_ok):.1f}%  failed seeds: "
+            f"{failed_reset}")
         print(
-            f"  recovery:             {recovered}/{rec_n} = {100 * recovered / max(rec_n, 1):.1f}% of recoverable states; "
+            f"  recovery:             {recovered}/{rec_n} = {100 * recovered / max(rec_n, 1):.1f}% of recoverable "
+                f"states; "
             f"unrecoverable {unrecoverable}/{n} = {100 * unrecoverable / n:.1f}% (unstable {outcomes['unstable']}, "
             f"object out of reach {outcomes['out_of_reach']}, arm in the table / finger off its range "
             f"{outcomes['impossible']}), "
             f"already solved {outcomes['solved']}/{n}; failed seeds: {failed_recovery}"
         )
-        print(f"  (from the arm-in-the-table / finger-off-range states anyway: {impossible_recovered}/{outcomes['impossible']})")
-        print(f"  label cost (act):     p50 {np.percentile(ms, 50):.3f} ms, p95 {np.percentile(ms, 95):.3f} ms over {len(ms)} calls")
+        print(
+            f"  (from the arm-in-the-table / finger-off-range states anyway: "
+                f"{impossible_recovered}/{outcomes['impossible']})"
+        )
+        print(
+            f"  label cost (act):     p50 {np.percentile(ms, 50):.3f} ms, p95 {np.percentile(ms, 95):.3f} ms over "
+                f"{len(ms)} calls"
+        )
         print(f"  actions outside action_space: {outside}")
 
 

@@ -19,19 +19,21 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
+from lerobot_dagger.envs import TASKS, make_expert
 from lerobot_dagger.envs.aloha.env import AlohaEnv
-from lerobot_dagger.envs.aloha.experts import make_expert
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--tasks", nargs="+", default=["transfer_cube", "insertion"])
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--steps", type=int, default=400)
     args = parser.parse_args()
     from gym_aloha.env import AlohaEnv as GymAlohaEnv
 
-    print(f"{'task':<14}{'seed':>5}{'max|dq| @100':>14}{'max|dq| episode':>17}{'first >1e-6':>13}{'stage ours/ref':>16}")
+    print(
+        f"{'task':<14}{'seed':>5}{'max|dq| @100':>14}{'max|dq| episode':>17}{'first >1e-6':>13}{'stage ours/ref':>16}"
+    )
     for task in args.tasks:
         expert = make_expert(task)
         for seed in range(args.seeds):
@@ -58,8 +60,10 @@ def main() -> None:
             first = int(np.argmax(errs > 1e-6)) if (errs > 1e-6).any() else -1
             at100 = errs[: min(100, len(errs))].max()
             print(f"{task:<14}{seed:>5}{at100:>14.2e}{errs.max():>17.2e}{first:>13}{f'{stage}/{ref_stage}':>16}")
-    print(f"({args.steps} control steps per episode; actions from the closed-loop expert in our env, replayed open "
-          "loop in gym-aloha; 'first >1e-6' is -1 when the bound holds for the whole episode)")
+    print(
+        f"({args.steps} control steps per episode; actions from the closed-loop expert in our env, replayed open "
+        "loop in gym-aloha; 'first >1e-6' is -1 when the bound holds for the whole episode)"
+    )
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ variant. The recorded variants build the frame dicts (`observation_to_frame` + t
 `add_frame` per step and `save_episode` per episode, and include `close()`, i.e. until every episode is durable.
 It reports the median and minimum wall time per variant, the overhead against the baseline (medians), and where the
 recorded variants spend their extra time in the loop thread (frame building, `add_frame`, `save_episode` / `close`).
-Part 1b does the same for the product's own collection loop (`lerobot_dagger.collect.run_episode` with the
+Part 1b does the same for the product's own collection loop (`lerobot_dagger.rollout.run_episode` with the
 expert labelling and acting at every step, as when recording demonstrations): not recording vs recording.
 Part 2 records `video-frames` frames of one 240x320 camera per codec and reports encode throughput (frames / s of
 `save_episode`+`flush`, PNG staging included) against the 50 fps real-time bar.
@@ -32,7 +32,8 @@ import numpy as np
 
 from lerobot_dagger import schema
 from lerobot_dagger.envs import make_env
-from lerobot_dagger.recorder import DaggerRecorder, EpisodeMeta
+from lerobot_dagger.provenance import EpisodeMeta
+from lerobot_dagger.recorder import DaggerRecorder, WriterOptions
 
 
 def dagger_cols(a: np.ndarray, t: int) -> dict:
@@ -95,7 +96,8 @@ def main() -> None:
             rec = None
             if name != "baseline":
                 rec = DaggerRecorder.create(tmp / f"{name}_{time.time_ns()}", repo_id="local/bench", fps=50,
-                                            features=feats, task="cube", background=(name == "background"))
+                                            features=feats, task="cube",
+                                            writer=WriterOptions(background=(name == "background")))
             return run_loop(env, episodes, steps, rec, feats)
 
         for name in variants:  # warm-up: imports, caches, first-file costs
@@ -115,36 +117,43 @@ def main() -> None:
                     f"ms/episode  overhead {100 * (med[v] / med['baseline'] - 1):+6.1f} %")
             if v != "baseline":
                 m = {k: float(np.median([x[k] for x in res[v]])) for k in ("build", "add", "save")}
-                line += (f"  | loop thread: frames {m['build'] / n_frames * 1e6:.0f} us, add_frame "
-                         f"{m['add'] / n_frames * 1e6:.0f} us per step, save_episode+close {m['save'] / args.episodes * 1e3:.1f}"
-                         f" ms per episode")
+                line += (
+                    f"  | loop thread: frames {m['build'] / n_frames * 1e6:.0f} us, add_frame "
+                    f"{m['add'] / n_frames * 1e6:.0f} us per step, save_episode+close "
+                    f"{m['save'] / args.episodes * 1e3:.1f} ms per episode"
+                )
             print(line)
         cpu = {v: float(np.median([x["cpu"] for x in res[v]])) for v in variants}
         thr = {v: float(np.median([x["thread"] for x in res[v]])) for v in variants}
         print("  CPU time (median; less sensitive to other load on the machine than wall time):")
         for v in variants:
-            print(f"    {v:<11} process {cpu[v]:6.2f} s (overhead {100 * (cpu[v] / cpu['baseline'] - 1):+6.1f} %), "
-                  f"loop thread {thr[v]:6.2f} s (overhead {100 * (thr[v] / thr['baseline'] - 1):+6.1f} %)")
+            print(
+                f"    {v:<11} process {cpu[v]:6.2f} s (overhead {100 * (cpu[v] / cpu['baseline'] - 1):+6.1f} %), "
+                f"loop thread {thr[v]:6.2f} s (overhead {100 * (thr[v] / thr['baseline'] - 1):+6.1f} %)"
+            )
         print("  runs (s): " + "; ".join(f"{v}: " + ", ".join(f"{x['wall']:.2f}" for x in res[v]) for v in variants))
         env.close()
 
-        # Part 1b: the product's own state-only collection loop (lerobot_dagger.collect.run_episode: the expert
+        # Part 1b: the product's own state-only collection loop (lerobot_dagger.rollout.run_episode: the expert
         # labels every state and acts, as when recording demonstrations), without vs with recording.
-        from lerobot_dagger.collect import ExpertSpec, SceneConfig, run_episode
+        from lerobot_dagger.config import ExpertSettings, SceneSettings
+        from lerobot_dagger.rollout import run_episode
         from lerobot_dagger.strategies import BCConfig, make_strategy
 
-        scene = SceneConfig(episode_length=args.steps)
-        cenv, expert, strategy = scene.make_env(), ExpertSpec().make("transfer_cube"), make_strategy(BCConfig(), 0)
+        scene = SceneSettings(episode_length=args.steps)
+        cenv, expert, strategy = scene.make_env(), ExpertSettings().make("transfer_cube"), make_strategy(BCConfig(), 0)
 
         def run_collect(name: str, episodes: int) -> float:
             rec = None
             if name != "baseline":
                 rec = DaggerRecorder.create(tmp / f"c{name}_{time.time_ns()}", repo_id="local/bench", fps=50,
-                                            features=feats, task="cube", background=(name == "background"))
+                                            features=feats, task="cube",
+                                            writer=WriterOptions(background=(name == "background")))
             t0 = time.perf_counter()
             for ep in range(episodes):
-                result = run_episode(cenv, 1000 + ep, strategy=strategy, expert=expert,
-                                     features=feats if rec is not None else None)
+                result = run_episode(
+                    cenv, 1000 + ep, strategy=strategy, expert=expert, features=feats if rec is not None else None
+                )
                 if rec is not None:
                     for frame in result.frames:
                         rec.add_frame(frame)
@@ -157,20 +166,25 @@ def main() -> None:
             run_collect(name, 1)
         cres: dict[str, list[float]] = {v: [] for v in variants}
         for r in range(args.rounds):
-            for name in variants[r % 3:] + variants[:r % 3]:
+            for name in variants[r % 3 :] + variants[: r % 3]:
                 cres[name].append(run_collect(name, args.episodes))
         cmed = {v: float(np.median(cres[v])) for v in variants}
-        print(f"collection loop (lerobot_dagger.collect.run_episode, expert demonstrations, episodes end on success), "
-              f"{args.episodes} episodes, {args.rounds} rounds (rotating order):")
+        print(
+            f"collection loop (lerobot_dagger.rollout.run_episode, expert demonstrations, episodes end on success), "
+            f"{args.episodes} episodes, {args.rounds} rounds (rotating order):"
+        )
         for v in variants:
-            print(f"  {v:<11} median {cmed[v]:6.2f} s  min {min(cres[v]):6.2f} s  "
-                  f"overhead {100 * (cmed[v] / cmed['baseline'] - 1):+6.1f} %")
+            print(
+                f"  {v:<11} median {cmed[v]:6.2f} s  min {min(cres[v]):6.2f} s  "
+                f"overhead {100 * (cmed[v] / cmed['baseline'] - 1):+6.1f} %"
+            )
         cenv.close()
         if args.video_frames <= 0:
             return
 
-        cam_env = make_env("transfer_cube", obs_type="pixels_agent_pos", cameras=["top"],
-                           observation_height=240, observation_width=320)
+        cam_env = make_env(
+            "transfer_cube", obs_type="pixels_agent_pos", cameras=["top"], observation_height=240, observation_width=320
+        )
         obs, _ = cam_env.reset(seed=0)
         q0 = np.asarray(obs["agent_pos"], np.float32)
         imgs = []  # real, moving camera frames, rendered before the timed part
@@ -182,7 +196,7 @@ def main() -> None:
         for codec in [c for c in args.codecs.split(",") if c]:
             try:
                 rec = DaggerRecorder.create(tmp / f"vid_{codec}", repo_id="local/bench", fps=50, features=vfeats,
-                                            task="cube", background=False, vcodec=codec)
+                                            task="cube", writer=WriterOptions(background=False, vcodec=codec))
                 t0 = time.perf_counter()
                 for t in range(args.video_frames):
                     rec.add_frame({"observation.state": q0, "observation.images.top": imgs[t], **dagger_cols(q0, t)})
@@ -191,20 +205,27 @@ def main() -> None:
                 rec.close()
                 t2 = time.perf_counter()
                 size = sum(p.stat().st_size for p in (tmp / f"vid_{codec}/videos").rglob("*.mp4"))
-                print(f"  {codec:<10} save+encode {t2 - t1:6.2f} s = {args.video_frames / (t2 - t1):6.1f} fps "
-                      f"(buffering {1e3 * (t1 - t0) / args.video_frames:.1f} ms/frame), mp4 {size / 1e3:.0f} kB")
+                print(
+                    f"  {codec:<10} save+encode {t2 - t1:6.2f} s = {args.video_frames / (t2 - t1):6.1f} fps "
+                    f"(buffering {1e3 * (t1 - t0) / args.video_frames:.1f} ms/frame), mp4 {size / 1e3:.0f} kB"
+                )
             except Exception as e:  # noqa: BLE001  (report codecs this FFmpeg build lacks, keep going)
                 print(f"  {codec:<10} failed: {e!r}"[:200])
-        img_feats = {**schema.observation_features(None, {"top": (240, 320)}, use_videos=False), **schema.dagger_features()}
+        img_feats = {
+            **schema.observation_features(None, {"top": (240, 320)}, use_videos=False),
+            **schema.dagger_features(),
+        }
         rec = DaggerRecorder.create(tmp / "img", repo_id="local/bench", fps=50, features=img_feats, task="cube",
-                                    background=False, use_videos=False)
+                                    use_videos=False, writer=WriterOptions(background=False))
         t1 = time.perf_counter()
         for t in range(args.video_frames):
             rec.add_frame({"observation.state": q0, "observation.images.top": imgs[t], **dagger_cols(q0, t)})
         rec.save_episode(EpisodeMeta())
         rec.close()
         t2 = time.perf_counter()
-        print(f"  {'png-image':<10} save {t2 - t1:6.2f} s = {args.video_frames / (t2 - t1):6.1f} fps (use_videos=False)")
+        print(
+            f"  {'png-image':<10} save {t2 - t1:6.2f} s = {args.video_frames / (t2 - t1):6.1f} fps (use_videos=False)"
+        )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -45,8 +45,8 @@ import logging
 # benchmark reads no video, so keep that out of the report.
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
-import numpy as np
-import torch
+import numpy as np  # noqa: E402  (after the logging set-up above)
+import torch  # noqa: E402
 
 REPO_ID = "local/training_speed"
 
@@ -127,22 +127,24 @@ class StepClock:
 def run_stock(root: Path, out: Path, steps: int, batch_size: int, warmup: int) -> tuple[dict, float]:
     import lerobot.scripts.lerobot_train as lt
 
-    from lerobot_dagger.training import _plain_argv, make_train_config
+    from lerobot_dagger.lerobot_compat.trainer import plain_argv
+    from lerobot_dagger.training import make_train_config
 
     cfg = make_train_config(root, repo_id=REPO_ID, policy=act_config(), output_dir=out, steps=steps,
                             batch_size=batch_size, episodes=None, seed=0, num_workers=0, log_freq=10_000, save_freq=0)
     t0 = time.perf_counter()
-    with _plain_argv(), StepClock() as clock:
+    with plain_argv(), StepClock() as clock:
         lt.train(cfg)
     return clock.summary(warmup), time.perf_counter() - t0
 
 
 def run_view(root: Path, out: Path, steps: int, batch_size: int, warmup: int, mode: str) -> tuple[dict, float]:
-    from lerobot_dagger.training import TrainingViewConfig, train_policy
+    from lerobot_dagger.config import TrainingViewConfig, TrainSettings
+    from lerobot_dagger.training import train_policy
 
+    settings = TrainSettings(steps=steps, batch_size=batch_size, view=TrainingViewConfig(mode=mode), log_freq=10_000)
     with StepClock() as clock:
-        r = train_policy(root, repo_id=REPO_ID, policy=act_config(), output_dir=out, steps=steps, batch_size=batch_size,
-                         view=TrainingViewConfig(mode=mode), seed=0, log_freq=10_000)
+        r = train_policy(root, repo_id=REPO_ID, policy=act_config(), output_dir=out, settings=settings, seed=0)
     return clock.summary(warmup), r.seconds
 
 
@@ -151,14 +153,16 @@ def data_path_ms(root: Path, batch_size: int, batches: int) -> tuple[float, floa
     from lerobot.datasets import LeRobotDataset
     from lerobot.datasets.sampler import EpisodeAwareSampler
 
-    from lerobot_dagger.training import TrainingView
+    from lerobot_dagger.training_view import TrainingView
 
-    stock = LeRobotDataset(REPO_ID, root=root, delta_timestamps={"action": [i / 50 for i in range(20)]}, return_uint8=True)
+    chunk = {"action": [i / 50 for i in range(20)]}
+    stock = LeRobotDataset(REPO_ID, root=root, delta_timestamps=chunk, return_uint8=True)
     view = TrainingView(stock)
     res = []
     for ds in (stock, view):
-        sampler = EpisodeAwareSampler(stock.meta.episodes["dataset_from_index"], stock.meta.episodes["dataset_to_index"],
-                                      shuffle=True, seed=0)
+        sampler = EpisodeAwareSampler(
+            stock.meta.episodes["dataset_from_index"], stock.meta.episodes["dataset_to_index"], shuffle=True, seed=0
+        )
         it = iter(torch.utils.data.DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=0))
         next(it)
         t0 = time.perf_counter()
@@ -184,12 +188,16 @@ def main() -> None:
     root = write_dataset(args.workdir / "dataset", args.episodes, args.length)
     logging.disable(logging.INFO)  # keep the trainer's per-run config dump out of the report
     print(f"dataset: {root} ({args.episodes} episodes x {args.length} frames, state-only)")
-    print(f"policy: ACT dim_model=128 dim_feedforward=512 enc=2 dec=1 vae_enc=4 chunk=20, batch {args.batch_size}, "
-          f"cpu, torch threads {torch.get_num_threads()}, os.cpu_count()={os.cpu_count()}, num_workers=0")
+    print(
+        f"policy: ACT dim_model=128 dim_feedforward=512 enc=2 dec=1 vae_enc=4 chunk=20, batch {args.batch_size}, "
+        f"cpu, torch threads {torch.get_num_threads()}, os.cpu_count()={os.cpu_count()}, num_workers=0"
+    )
 
     stock_ms, view_ms = data_path_ms(root, args.batch_size, args.data_batches)
-    print(f"data path alone ({args.data_batches} batches of {args.batch_size}): stock {stock_ms:.1f} ms/batch, "
-          f"view {view_ms:.1f} ms/batch ({stock_ms / view_ms:.0f}x)")
+    print(
+        f"data path alone ({args.data_batches} batches of {args.batch_size}): stock {stock_ms:.1f} ms/batch, "
+        f"view {view_ms:.1f} ms/batch ({stock_ms / view_ms:.0f}x)"
+    )
 
     names = ["stock", f"view[{args.mode}]"]
     runs: dict[str, list[dict]] = {k: [] for k in names}
@@ -202,17 +210,24 @@ def main() -> None:
             else:
                 m, wall = run_view(root, out, args.steps, args.batch_size, args.warmup, args.mode)
             runs[name].append(m | {"wall": wall})
-            print(f"  rep {rep} {name:>14}: {m['steps_per_s']:5.2f} steps/s (steps {args.warmup + 1}..{args.steps}); "
-                  f"per step data {m['data_s'] * 1000:6.1f} ms, update {m['update_s'] * 1000:6.1f} ms (medians); "
-                  f"train() wall {wall:5.1f} s", flush=True)
+            print(
+                f"  rep {rep} {name:>14}: {m['steps_per_s']:5.2f} steps/s (steps {args.warmup + 1}..{args.steps}); "
+                f"per step data {m['data_s'] * 1000:6.1f} ms, update {m['update_s'] * 1000:6.1f} ms (medians); "
+                f"train() wall {wall:5.1f} s",
+                flush=True,
+            )
     print("summary (median over reps):")
     med = {n: {k: statistics.median(r[k] for r in runs[n]) for k in runs[n][0]} for n in names}
     for n in names:
         m = med[n]
-        print(f"  {n:>14}: {m['steps_per_s']:5.2f} steps/s; data {m['data_s'] * 1000:6.1f} ms + update "
-              f"{m['update_s'] * 1000:6.1f} ms per step; train() wall {m['wall']:5.1f} s")
-    print(f"  training-loop speed-up view/stock: {med[names[1]]['steps_per_s'] / med['stock']['steps_per_s']:.2f}x; "
-          f"data time per step {med['stock']['data_s'] / med[names[1]]['data_s']:.0f}x lower")
+        print(
+            f"  {n:>14}: {m['steps_per_s']:5.2f} steps/s; data {m['data_s'] * 1000:6.1f} ms + update "
+            f"{m['update_s'] * 1000:6.1f} ms per step; train() wall {m['wall']:5.1f} s"
+        )
+    print(
+        f"  training-loop speed-up view/stock: {med[names[1]]['steps_per_s'] / med['stock']['steps_per_s']:.2f}x; "
+        f"data time per step {med['stock']['data_s'] / med[names[1]]['data_s']:.0f}x lower"
+    )
 
 
 if __name__ == "__main__":

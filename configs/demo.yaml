@@ -2,13 +2,15 @@
 # a small ACT on CPU): 10 expert demos, then 2 rounds of beta-DAgger with 5 rollouts each, evaluated on 10
 # held-out seeds per round. Sized for <= 10 minutes on 2 cores.
 output_dir: outputs/demo
-task: transfer_cube
-obs_type: state
-episode_length: 400
+scene:
+  task: transfer_cube
+  obs_type: state
+  episode_length: 400
 initial_demos: 10
 rounds: 2
 episodes_per_round: 5
-eval_episodes: 10
+eval:
+  episodes: 10
 seed: 0
 policy:
   type: act

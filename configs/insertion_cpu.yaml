@@ -1,13 +1,15 @@
 # Insertion, state observations, a small ACT on CPU (2 cores): 4 rounds of HG-DAgger after 20 demos.
-# Same policy and training budget as transfer_cube_cpu.yaml (tuned there; insertion's BC was not measured).
+# The transfer-cube preset's policy and training; BC on 50 demos does not learn insertion yet (README).
 output_dir: outputs/insertion_cpu
-task: insertion
-obs_type: state
-episode_length: 400
+scene:
+  task: insertion
+  obs_type: state
+  episode_length: 400
 initial_demos: 20
 rounds: 4
 episodes_per_round: 10
-eval_episodes: 40
+eval:
+  episodes: 40
 seed: 0
 policy:
   type: act

@@ -1,28 +1,22 @@
-# Transfer cube, state observations, a small ACT on CPU (2 cores): 4 rounds of HG-DAgger after 20 demos.
-# BC on 50 demos with this preset (`benchmarks/bc_baseline.py`, 40 held-out seeds, 1 torch thread): 35/40 and 37/40
-# (seeds 0 / 1; 81.5% and 95% on 200 held-out seeds). HG-DAgger reaches BC's best with 0.4-0.7x its expert labels
-# (`benchmarks/dagger_vs_bc.py`, three seeds, README). What made the difference: demos recorded
-# `post_success_steps` (50) past the first success; before, every demo ended at the first touch of the handover,
-# the left gripper's closing was labelled on a frame or two, and the policy held the cube between open fingers
-# (BC 17/40 at best over a dozen variants, see the README).
-# ACT's default normalization_mapping has no "ENV" entry, so `observation.environment_state` (object poses in
-# metres, std ~5 cm) would reach the network unnormalized next to unit-variance joints: mapped to MEAN_STD below.
-# The LR decays on a cosine (LeRobot's scheduler config); relative action chunks (train.relative_actions) are
-# worse here (2/40 on 50 demos with post-success steps).
-# Rounds 1..4 warm-start from the previous round and fine-tune 1500 steps on the aggregate.
+# Transfer cube, state observations, a small ACT on CPU (2 cores): 20 demos, then 4 rounds of HG-DAgger.
+# The measured BC and DAgger-vs-BC setting (README, Benchmarks). ENV features are normalized (ACT's default
+# mapping has none); the LR decays on a cosine; rounds 1..4 warm-start and fine-tune 1500 steps.
 output_dir: outputs/transfer_cube_cpu
-task: transfer_cube
-obs_type: state
-episode_length: 400
-post_success_steps: 50
+scene:
+  task: transfer_cube
+  obs_type: state
+  episode_length: 400
+collection:
+  expert:
+    # Labels that push friction-stalled shoulder / elbow joints a full dead band (DAgger labels at stalled states).
+    break_friction: true
+  post_success_steps: 50
 initial_demos: 20
 rounds: 4
 episodes_per_round: 10
-eval_episodes: 40
+eval:
+  episodes: 40
 seed: 0
-expert:
-  # Labels that push friction-stalled shoulder / elbow joints a full dead band (DAgger labels at stalled states).
-  break_friction: true
 policy:
   type: act
   dim_model: 128

@@ -11,19 +11,19 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGE, OBS_IMAGES, OBS_STATE
 
-#: `--env.task` value → our task name.
-LEROBOT_TASKS = {"TransferCube-v0": "transfer_cube", "Insertion-v0": "insertion"}
-ENV_STATE_DIM = {"transfer_cube": 7, "insertion": 14}
+from lerobot_dagger.envs.registry import EPISODE_LENGTH, TASKS, task_for_lerobot
+from lerobot_dagger.schema import ACTION_DIM
 
 
 @EnvConfig.register_subclass("aloha_dagger")
 @dataclass
 class AlohaDaggerEnvConfig(EnvConfig):
-    """The lerobot-dagger ALOHA scenes as a LeRobot env. `task` is 'TransferCube-v0' or 'Insertion-v0'."""
+    """The lerobot-dagger ALOHA scenes as a LeRobot env. `task` is a `TaskSpec.lerobot_task` of the registry
+    ('TransferCube-v0', 'Insertion-v0')."""
 
-    task: str | None = "TransferCube-v0"
+    task: str | None = TASKS["transfer_cube"].lerobot_task
     fps: int = 50
-    episode_length: int = 400
+    episode_length: int = EPISODE_LENGTH
     # 'state' | 'pixels' | 'pixels_agent_pos' (see lerobot_dagger.envs.aloha.env.AlohaEnv)
     obs_type: str = "pixels_agent_pos"
     cameras: list[str] = field(default_factory=lambda: ["top"])
@@ -31,25 +31,23 @@ class AlohaDaggerEnvConfig(EnvConfig):
     observation_width: int = 640
     render_mode: str = "rgb_array"
     features: dict[str, PolicyFeature] = field(
-        default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(14,))}
+        default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
     )
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self):
-        if self.task not in LEROBOT_TASKS:
-            raise ValueError(f"Unknown --env.task {self.task!r}; expected one of {sorted(LEROBOT_TASKS)}")
+        spec = task_for_lerobot(self.task)
         image = PolicyFeature(type=FeatureType.VISUAL, shape=(self.observation_height, self.observation_width, 3))
         self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE}
         if self.obs_type == "state":
-            self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(14,))
-            dim = ENV_STATE_DIM[LEROBOT_TASKS[self.task]]
-            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(dim,))
+            self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(ACTION_DIM,))
+            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(spec.env_state_dim,))
         elif self.obs_type == "pixels":
             for cam in self.cameras:
                 self.features[cam] = image
                 self.features_map[cam] = f"{OBS_IMAGE}.{cam}"
         elif self.obs_type == "pixels_agent_pos":
-            self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(14,))
+            self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(ACTION_DIM,))
             for cam in self.cameras:
                 self.features[f"pixels/{cam}"] = image
                 self.features_map[f"pixels/{cam}"] = f"{OBS_IMAGES}.{cam}"
@@ -62,7 +60,7 @@ class AlohaDaggerEnvConfig(EnvConfig):
 
     @property
     def gym_id(self) -> str:
-        return f"lerobot_dagger/{self.task}"
+        return task_for_lerobot(self.task).gym_id
 
     @property
     def gym_kwargs(self) -> dict:

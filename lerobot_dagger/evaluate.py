@@ -1,14 +1,25 @@
-"""Evaluate a policy: success rate with a Wilson 95% interval over episodes on held-out seeds."""
+"""Evaluate a policy: success rate with a Wilson 95% interval over episodes on held-out seeds.
+
+Evaluation episode i of seed `s` resets with `EVAL_SEED_OFFSET + s·100000 + i`, disjoint from every collection
+seed (`collection.collection_seed`), so the same seed gives the same held-out scenes to every strategy and round.
+"""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 from tqdm import tqdm
 
-from lerobot_dagger.collect import RolloutSpec, SceneConfig, iter_episodes
+from lerobot_dagger.config import EvalSettings, SceneSettings
+from lerobot_dagger.rollout import RolloutSpec, iter_episodes
+
+EVAL_SEED_OFFSET = 10**9
+
+
+def eval_seeds(base: int, n: int) -> list[int]:
+    """The `n` held-out reset seeds of evaluation seed `base`."""
+    return [EVAL_SEED_OFFSET + base * 100_000 + i for i in range(n)]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -21,11 +32,16 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # At 0 and n successes the bound is exactly 0 / 1 (the float arithmetic leaves a rounding residue).
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == n else min(1.0, centre + half)
+    return low, high
 
 
 @dataclass(frozen=True)
 class EvalResult:
+    """Successes of one evaluation; `as_dict()` gives the metrics fields (`success_rate`, `success_ci_low`, ...)."""
+
     successes: int
     n_episodes: int
     success_rate: float
@@ -42,11 +58,15 @@ class EvalResult:
         }
 
 
-def evaluate(checkpoint: str, scene: SceneConfig, seeds: Sequence[int], *, num_envs: int = 1, device: str = "cpu",
+def evaluate(checkpoint: str, scene: SceneSettings, settings: EvalSettings, *, seed: int,
              progress: bool = True) -> EvalResult:
-    """Roll out the policy alone (no expert) from each seed; success = the task's final reward stage reached."""
-    spec = RolloutSpec(scene=scene, strategy=None, checkpoint=str(checkpoint), device=device)
-    results = list(tqdm(iter_episodes(spec, seeds, num_envs), total=len(seeds), desc="eval", unit="ep", disable=not progress))
+    """Roll out the policy alone (no expert) on `settings.episodes` held-out seeds of `seed` (`eval_seeds`);
+    success = the task's final reward stage reached within `scene.episode_length` steps."""
+    settings.validate()
+    seeds = eval_seeds(seed, settings.episodes)
+    spec = RolloutSpec(scene=scene.copy(), strategy=None, checkpoint=str(checkpoint), device=settings.device)
+    episodes = iter_episodes(spec, seeds, settings.num_envs)
+    results = list(tqdm(episodes, total=len(seeds), desc="eval", unit="ep", disable=not progress))
     k = sum(r.success for r in results)
     low, high = wilson_interval(k, len(results))
     stage = sum(r.max_reward_stage for r in results) / max(len(results), 1)

@@ -75,6 +75,9 @@ def plot_runs(metrics_paths: Sequence[Path | str], out_png: Path | str, *, title
 
     Returns:
         `out_png` as a Path.
+
+    Raises:
+        MetricsError: no paths given, or a metrics file that `read_metrics` rejects.
     """
     import matplotlib
 

@@ -17,7 +17,7 @@ stay absolute, LeRobot's default exclusion). So:
     the unnormalizer adds the cached state back. `add_relative_steps` inserts the pair; the checkpoint saves it.
   * inference must anchor a whole chunk at the state of the step that predicted it. LeRobot 0.6.1's per-step
     loop (pre -> `select_action` -> post) would re-anchor queued actions to later states (LeRobot's own rollout
-    refuses relative policies for that reason), so `lerobot_dagger.collect.PolicyRunner` runs such a checkpoint
+    refuses relative policies for that reason), so `lerobot_dagger.policy_runner.PolicyRunner` runs such a checkpoint
     by chunks: `predict_action_chunk`, the first `n_action_steps` postprocessed together, then served in order.
 The dataset always holds absolute actions.
 """
@@ -49,7 +49,9 @@ _STATE = "observation.state"
 def _relative_step(action_names: Sequence[str]):
     from lerobot.processor import RelativeActionsProcessorStep
 
-    return RelativeActionsProcessorStep(enabled=True, exclude_joints=list(EXCLUDE_JOINTS), action_names=list(action_names))
+    return RelativeActionsProcessorStep(
+        enabled=True, exclude_joints=list(EXCLUDE_JOINTS), action_names=list(action_names)
+    )
 
 
 def relative_mask(action_names: Sequence[str]) -> np.ndarray:

@@ -1,58 +1,220 @@
-"""`lerobot-dagger rollout`: a short rollout of each scene that saves camera frames as PNG files.
+"""Roll out episodes: env + learner + expert + strategy → frames for the recorder (and for evaluation).
 
-A smoke test of a fresh install (physics, headless rendering, file output) that needs no policy: the arms follow
-a smooth, seeded joint-space sweep around their start pose.
+One step of an episode (see `run_episode`)::
+
+    state  = env.get_state()                         # complete simulator snapshot
+    label  = expert.act(state)                       # what the expert would do here (always, ~1 ms)
+    propose = learner.act(obs)                       # the learner's proposal (skipped for pure demos)
+    d      = strategy.decide(propose, label)         # who acts, is it a label, gate score, segment
+    exec   = label if d.expert_acts else propose
+    frame  = obs + {action: label if d.labeled else exec, provenance...}
+    obs    = env.step(exec)
+
+Action chunking on a handover: whenever control passes between learner and expert (either way) the learner's
+queued chunk is dropped (`policy.reset()`), so after the expert hands back, the learner re-plans from the state
+the expert left it in instead of replaying actions planned before the takeover.
+
+Parallelism: `iter_episodes(spec, seeds, num_envs=N)` runs episodes in N worker processes (each builds its own
+env, expert and learner once); results come back in seed order, and each episode depends only on its seed, so
+the data are identical for any N.
 """
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
+import concurrent.futures
+import logging
+import multiprocessing
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
-from PIL import Image
-from tqdm import tqdm
 
-from lerobot_dagger.envs import GYM_IDS, make_env
-from lerobot_dagger.envs.aloha.scene import CAMERAS
+from lerobot_dagger import schema
+from lerobot_dagger.config import ExpertSettings, SceneSettings
+from lerobot_dagger.errors import ConfigError, SimulationUnstableError
+from lerobot_dagger.policy_runner import PolicyRunner
+from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, make_strategy
 
+logger = logging.getLogger(__name__)
 
-def sweep_action(start: np.ndarray, t: int, phase: np.ndarray, amplitude: float = 0.3) -> np.ndarray:
-    """(14,) joint targets: start pose plus a slow sinusoid per joint (period 2 s at 50 Hz); grippers cycle."""
-    action = start + amplitude * np.sin(2 * np.pi * t / 100 + phase)
-    action[[6, 13]] = 0.5 + 0.4 * np.sin(2 * np.pi * t / 100 + phase[[6, 13]])
-    return action
+_NAN_ACTION = np.full(schema.ACTION_DIM, np.nan, dtype=np.float32)
 
 
-def rollout(task: str, out_dir: Path, steps: int, seed: int, cameras: list[str], every: int) -> list[Path]:
-    env = make_env(task, obs_type="pixels_agent_pos", cameras=cameras)
+@dataclass
+class EpisodeResult:
+    """One rolled-out episode. `frames` are recorder frames (empty when not recording)."""
+
+    seed: int
+    success: bool
+    length: int
+    frames: list[dict] = field(default_factory=list, repr=False)
+    max_reward_stage: int = 0
+    #: The simulation diverged (e.g. a learner commanded violent jumps): the episode ended at that step (a failure
+    #: unless it had already succeeded, during post-success steps).
+    unstable: bool = False
+
+
+def _frame(obs: dict, features: dict, decision: Decision, label, executed, proposal) -> dict:
+    frame = schema.observation_to_frame(obs, features)
+    frame[schema.ACTION] = np.asarray(label if decision.labeled else executed, dtype=np.float32)
+    frame[schema.INTERVENTION] = np.array([decision.intervention])
+    frame[schema.CONTROL_SOURCE] = np.array([int(decision.source)], dtype=np.int64)
+    frame[schema.EXPERT_LABELED] = np.array([decision.labeled])
+    frame[schema.POLICY_ACTION] = _NAN_ACTION if proposal is None else np.asarray(proposal, dtype=np.float32)
+    frame[schema.EXPERT_ACTION] = _NAN_ACTION if label is None else np.asarray(label, dtype=np.float32)
+    frame[schema.EXECUTED_ACTION] = np.asarray(executed, dtype=np.float32)
+    frame[schema.GATE_SCORE] = np.array([decision.gate_score], dtype=np.float32)
+    frame[schema.SEGMENT] = np.array([int(decision.segment)], dtype=np.int64)
+    return frame
+
+
+_AUTONOMOUS = Decision(source=schema.ControlSource.POLICY, labeled=False)
+
+
+def run_episode(
+    env,
+    seed: int,
+    *,
+    strategy: Strategy | None,
+    expert=None,
+    policy: PolicyRunner | None = None,
+    features: dict[str, dict] | None = None,
+    on_frame=None,
+    post_success_steps: int = 0,
+) -> EpisodeResult:
+    """Roll out one episode from `env.reset(seed=seed)`.
+
+    The episode ends at truncation (the env's time limit), or `post_success_steps` steps after the first success
+    (0: at it), whatever the task state in between; `EpisodeResult.success` says whether success was reached.
+
+    Args:
+        strategy: decides each step; None runs the learner alone (evaluation: no expert queries).
+        expert: the expert (needed unless `strategy` is None).
+        policy: the learner (needed unless the strategy is pure demonstration).
+        features: recorder features; when given, each step's frame is kept in `EpisodeResult.frames`.
+        on_frame: optional callback `(frame, step)` (live view), called with each recorded frame.
+        post_success_steps: steps to go on after the first success (see `CollectionSettings.post_success_steps`).
+    """
     rng = np.random.default_rng(seed)
-    phase = rng.uniform(0, 2 * np.pi, size=14)
-    obs, _ = env.reset(seed=seed)
-    start = obs["agent_pos"].copy()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    for t in tqdm(range(steps), desc=task, unit="step"):
-        if t % every == 0:
-            for cam, frame in obs["pixels"].items():
-                path = out_dir / f"{task}_{cam}_{t:04d}.png"
-                Image.fromarray(frame).save(path)
-                written.append(path)
-        obs, *_ = env.step(sweep_action(start, t, phase))
-    env.close()
-    return written
+    obs, info = env.reset(seed=seed)
+    if strategy is not None:
+        strategy.reset(rng)
+        expert.reset(seed=int(rng.integers(2**63)))  # the operator's noise depends only on this episode's seed
+    if policy is not None:
+        policy.reset()
+    uses_policy = policy is not None and (strategy is None or strategy.config.needs_policy)
+    frames, stage, t = [], 0, 0
+    success_step = None  # step count at the first success
+    expert_in_control = None
+    sim = env.unwrapped
+    while True:
+        proposal = policy.act(obs) if uses_policy else None
+        if strategy is None:
+            label, decision = None, _AUTONOMOUS
+        else:
+            label = expert.act(sim.get_state())
+            decision = strategy.decide(proposal, label)
+        executed = proposal if strategy is None else strategy.execute(decision, proposal, label)
+        if uses_policy and expert_in_control is not None and decision.expert_acts != expert_in_control:
+            policy.reset()  # handover: the queued chunk was planned for a different situation
+        expert_in_control = decision.expert_acts
+        if features is not None:
+            frame = _frame(obs, features, decision, label, executed, proposal)
+            frames.append(frame)
+            if on_frame is not None:
+                on_frame(frame, t)
+        try:
+            obs, _, _terminated, truncated, info = env.step(executed)
+        except SimulationUnstableError as err:
+            # Keep the frames up to and including the step that broke the physics (its observation and label are
+            # valid); the episode ends there, not the round (a success reached before the post-success steps stays).
+            logger.warning("episode seed %d ended early: %s", seed, err)
+            return EpisodeResult(seed=seed, success=success_step is not None, length=t + 1, frames=frames,
+                                 max_reward_stage=stage, unstable=True)
+        t += 1
+        stage = max(stage, int(info["reward_stage"]))
+        if success_step is None and info["is_success"]:
+            success_step = t
+        # The env terminates on success (`_terminated`); past the first success only the post-success budget counts.
+        if truncated or (success_step is not None and t - success_step >= post_success_steps):
+            break
+    return EpisodeResult(seed=seed, success=success_step is not None, length=t, frames=frames, max_reward_stage=stage)
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(prog="lerobot-dagger rollout", description=__doc__.splitlines()[0])
-    parser.add_argument("--tasks", nargs="+", default=sorted(GYM_IDS), choices=sorted(GYM_IDS))
-    parser.add_argument("--steps", type=int, default=100)
-    parser.add_argument("--every", type=int, default=25, help="save a frame every N steps")
-    parser.add_argument("--cameras", nargs="+", default=["top"], choices=CAMERAS)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("outputs/rollout"))
-    args = parser.parse_args()
-    for task in args.tasks:
-        paths = rollout(task, args.out, args.steps, args.seed, args.cameras, args.every)
-        print(f"{task}: {len(paths)} frames in {args.out}")
-    return 0
+@dataclass(frozen=True)
+class RolloutSpec:
+    """Everything a (worker) process needs to roll out episodes of one round."""
+
+    scene: SceneSettings
+    strategy: StrategyConfig | None
+    round_index: int = 0
+    expert: ExpertSettings = ExpertSettings()
+    checkpoint: str | None = None
+    features: dict | None = None
+    device: str = "cpu"
+    #: Control steps recorded past the first success (`CollectionSettings.post_success_steps`); evaluation
+    #: (no strategy) always stops at the first success.
+    post_success_steps: int = 0
+
+
+class _Worker:
+    """Env, expert, learner and strategy of one process, built once and reused for its episodes."""
+
+    def __init__(self, spec: RolloutSpec):
+        self.spec = spec
+        self.env = spec.scene.make_env()
+        self.strategy = make_strategy(spec.strategy, spec.round_index) if spec.strategy is not None else None
+        self.expert = spec.expert.make(spec.scene.task) if spec.strategy is not None else None
+        needs_policy = spec.strategy is None or spec.strategy.needs_policy
+        if needs_policy and spec.checkpoint is None:
+            raise ConfigError(f"strategy {getattr(spec.strategy, 'type', 'eval')!r} needs a policy checkpoint, got "
+                f"None")
+        self.policy = PolicyRunner(spec.checkpoint, spec.device) if needs_policy else None
+
+    def run(self, seed: int, on_frame=None) -> EpisodeResult:
+        post = self.spec.post_success_steps if self.strategy is not None else 0
+        return run_episode(
+            self.env,
+            seed,
+            strategy=self.strategy,
+            expert=self.expert,
+            policy=self.policy,
+            features=self.spec.features,
+            on_frame=on_frame,
+            post_success_steps=post,
+        )
+
+
+_PROCESS_WORKER: _Worker | None = None
+
+
+def _init_process(spec: RolloutSpec) -> None:
+    global _PROCESS_WORKER  # one worker per process; the pool's initializer is the only writer
+    import torch
+
+    torch.set_num_threads(1)  # N processes on N cores: no oversubscription
+    _PROCESS_WORKER = _Worker(spec)
+
+
+def _run_in_process(seed: int) -> EpisodeResult:
+    return _PROCESS_WORKER.run(seed)
+
+
+def iter_episodes(spec: RolloutSpec, seeds: Sequence[int], num_envs: int = 1, on_frame=None) -> Iterator[EpisodeResult]:
+    """Yield the episodes of `seeds` in order, rolled out in `num_envs` processes (1: in this process).
+
+    `on_frame` (live view) is only supported in-process (num_envs=1).
+    """
+    seeds = [int(s) for s in seeds]
+    if num_envs < 1:
+        raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
+    if num_envs == 1 or len(seeds) <= 1:
+        worker = _Worker(spec)
+        for seed in seeds:
+            yield worker.run(seed, on_frame=on_frame)
+        return
+    context = multiprocessing.get_context("spawn")  # torch and MuJoCo GL contexts do not survive fork
+    with concurrent.futures.ProcessPoolExecutor(
+        max_workers=min(num_envs, len(seeds)), mp_context=context, initializer=_init_process, initargs=(spec,)
+    ) as pool:
+        yield from pool.map(_run_in_process, seeds)

@@ -52,6 +52,7 @@ MOTOR_NAMES = [
 ]
 #: Indices of the 12 arm joints in a (14,) action / state (everything but the two grippers, 6 and 13).
 ARM_JOINT_DIMS = [i for i, name in enumerate(MOTOR_NAMES) if not name.endswith("_gripper")]
+GRIPPER_DIMS = tuple(i for i, name in enumerate(MOTOR_NAMES) if name.endswith("_gripper"))
 
 
 class ControlSource(IntEnum):
@@ -156,7 +157,7 @@ def observation_to_frame(obs: dict, features: dict[str, dict]) -> dict[str, np.n
     frame = {}
     for key, source, is_image in _frame_plan(tuple(features)):
         if is_image:
-            pixels = obs["pixels"] if "pixels" in obs else obs
+            pixels = obs.get("pixels", obs)
             if source not in pixels:
                 cams = sorted(k for k, v in pixels.items() if getattr(v, "ndim", 0) == 3)
                 raise KeyError(f"Observation has no camera {source!r} for feature {key!r} (cameras: {cams})")

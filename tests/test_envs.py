@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import ast
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 import gymnasium as gym
 import mujoco
@@ -11,11 +14,13 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from lerobot_dagger.envs import GYM_IDS, make_env
+from lerobot_dagger.envs import EPISODE_LENGTH, TASKS, AlohaDaggerEnvConfig, make_env, make_expert
 from lerobot_dagger.envs.aloha.env import AlohaEnv
-from lerobot_dagger.envs.aloha.scene import CAMERAS, TASK_XML, load_model
+from lerobot_dagger.envs.aloha.scene import CAMERAS, load_model
+from lerobot_dagger.envs.registry import GYM_ENTRY_POINT
 
-TASKS = sorted(GYM_IDS)
+TASK_NAMES = sorted(TASKS)
+ENVS_DIR = Path(__file__).resolve().parents[1] / "envs"
 
 
 def smooth_actions(env: AlohaEnv, n: int, seed: int, amplitude: float = 0.4) -> np.ndarray:
@@ -30,15 +35,15 @@ def smooth_actions(env: AlohaEnv, n: int, seed: int, amplitude: float = 0.4) -> 
     return np.clip(actions, env.action_space.low, env.action_space.high)
 
 
-@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("task", TASK_NAMES)
 def test_check_env(task):
-    env = gym.make(GYM_IDS[task], obs_type="pixels_agent_pos", observation_height=48, observation_width=64)
+    env = gym.make(TASKS[task].gym_id, obs_type="pixels_agent_pos", observation_height=48, observation_width=64)
     check_env(env.unwrapped)
     env.close()
-    check_env(gym.make(GYM_IDS[task], obs_type="state").unwrapped, skip_render_check=True)
+    check_env(gym.make(TASKS[task].gym_id, obs_type="state").unwrapped, skip_render_check=True)
 
 
-@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("task", TASK_NAMES)
 def test_parity_with_gym_aloha(task):
     """Same initial state, same actions → qpos within 1e-6 of gym-aloha over 100 steps (in fact bit-identical);
     same reward stages."""
@@ -63,7 +68,7 @@ def test_parity_with_gym_aloha(task):
         assert reward == ref_reward, f"step {t}: reward stage {reward} vs gym-aloha {ref_reward}"
 
 
-@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("task", TASK_NAMES)
 def test_seeded_reset_places_objects_like_gym_aloha(task):
     from gym_aloha.utils import sample_box_pose, sample_insertion_pose
 
@@ -101,7 +106,7 @@ def test_two_envs_do_not_interfere():
     np.testing.assert_array_equal(a2.reset(seed=1)[0]["environment_state"], obs_a["environment_state"])
 
 
-@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("task", TASK_NAMES)
 def test_get_set_state_is_bit_exact(task):
     env = AlohaEnv(task)
     actions = smooth_actions(env, 120, seed=5)
@@ -125,22 +130,23 @@ def test_get_set_state_is_bit_exact(task):
         snapshot.qpos[0] = 1.0
 
 
-@pytest.mark.parametrize("xml", sorted(TASK_XML))
-def test_scene_compiles_and_steps_without_warnings(xml):
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_scene_compiles_and_steps_without_warnings(task):
     # Random control as a random walk of joint targets: independent uniform targets over the whole range every
     # 20 ms ask the 1600-kp position servos for impossible jumps (gym-aloha's dm_control raises there too).
-    env = AlohaEnv(xml)
+    env = AlohaEnv(task)
     rng = np.random.default_rng(0)
     action = env.reset(seed=0)[0]["agent_pos"]
     for _ in range(200):
         action = np.clip(action + rng.normal(0, 0.05, 14), env.action_space.low, env.action_space.high)
         env.step(action)
     assert all(env.data.warning[w].number == 0 for w in range(len(mujoco.mjtWarning.__members__) - 1))
-    assert load_model(xml).nu == 16
+    assert load_model(TASKS[task].mjcf).nu == 16
 
 
 def test_pixel_observations_and_all_cameras():
-    env = make_env("insertion", obs_type="pixels_agent_pos", cameras=list(CAMERAS), observation_height=60, observation_width=80)
+    env = make_env("insertion", obs_type="pixels_agent_pos", cameras=list(CAMERAS), observation_height=60,
+                   observation_width=80)
     obs, _ = env.reset(seed=0)
     assert set(obs["pixels"]) == set(CAMERAS)
     for frame in obs["pixels"].values():
@@ -226,3 +232,97 @@ def test_lerobot_env_config_is_registered_and_makes_envs():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "AlohaDaggerEnvConfig lerobot_dagger/Insertion-v0" in out.stdout
+
+
+def test_every_task_table_is_derived_from_the_registry():
+    """Gym ids, the LeRobot EnvConfig's tasks and feature sizes, the env's task, the expert classes: all from TASKS."""
+    registered = {env_id: spec for env_id, spec in gym.registry.items() if spec.entry_point == GYM_ENTRY_POINT}
+    assert set(registered) == {spec.gym_id for spec in TASKS.values()}
+    assert {i for i in gym.registry if i.startswith("lerobot_dagger/")} == set(registered)
+    lerobot_tasks = sorted(spec.lerobot_task for spec in TASKS.values())
+    for name, spec in TASKS.items():
+        assert spec.name == name
+        assert registered[spec.gym_id].kwargs == {"task": name}
+        assert registered[spec.gym_id].max_episode_steps == EPISODE_LENGTH
+        config = AlohaDaggerEnvConfig(task=spec.lerobot_task, obs_type="state")
+        assert config.gym_id == spec.gym_id
+        assert config.features["environment_state"].shape == (spec.env_state_dim,)
+        for not_a_lerobot_task in (name, spec.gym_id):
+            with pytest.raises(ValueError, match=re.escape(f"expected one of {lerobot_tasks}")):
+                AlohaDaggerEnvConfig(task=not_a_lerobot_task)
+        env = make_env(name)
+        assert env.unwrapped.task is spec
+        assert env.observation_space["environment_state"].shape == (spec.env_state_dim,)
+        assert env.reset(seed=0)[0]["environment_state"].shape == (spec.env_state_dim,)
+        expert = make_expert(name)
+        assert isinstance(expert, spec.expert) and expert.task is spec
+        env.close()
+    # The dataset task strings are part of the recorded datasets: they never change.
+    assert {name: spec.instruction for name, spec in TASKS.items()} == {
+        "transfer_cube": "Transfer the cube from the right gripper to the left",
+        "insertion": "Insert the peg into the socket",
+    }
+
+
+def _envs_imports() -> dict[str, list[tuple[str, list[str]]]]:
+    """Module name → (imported module, imported names) of every import statement of `envs/`, including imports
+    inside functions, except those under `if TYPE_CHECKING:`."""
+    modules = {}
+    for path in sorted(ENVS_DIR.rglob("*.py")):
+        parts = path.relative_to(ENVS_DIR).with_suffix("").parts
+        name = ".".join(("lerobot_dagger", "envs", *parts[: -1 if parts[-1] == "__init__" else None]))
+        tree = ast.parse(path.read_text())
+        skipped = {
+            id(n)
+            for node in ast.walk(tree)
+            if isinstance(node, ast.If) and ast.unparse(node.test) in ("TYPE_CHECKING", "typing.TYPE_CHECKING")
+            for n in ast.walk(node)
+        }
+        imports = []
+        for node in ast.walk(tree):
+            if id(node) in skipped:
+                continue
+            if isinstance(node, ast.Import):
+                imports += [(alias.name, []) for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                assert node.level == 0, f"{name}: relative import"
+                imports.append((node.module, [alias.name for alias in node.names]))
+        modules[name] = imports
+    return modules
+
+
+def test_envs_modules_have_no_import_cycle_and_no_private_imports():
+    modules = _envs_imports()
+    graph = {}
+    for name, imports in modules.items():
+        edges = set()
+        for module, names in imports:
+            assert (
+                not module.startswith("lerobot_dagger.")
+                or module.startswith("lerobot_dagger.envs")
+                or module in ("lerobot_dagger.schema", "lerobot_dagger.errors")
+            ), f"{name} imports core module {module}"
+            if module.startswith("lerobot_dagger."):
+                private = [n for n in names if n.startswith("_")]
+                assert not private, f"{name} imports private names {private} of {module}"
+            for target in [f"{module}.{n}" for n in names if f"{module}.{n}" in modules] or [module]:
+                if target in modules and target != name:
+                    edges.add(target)
+        graph[name] = edges
+    assert "lerobot_dagger.envs.registry" in graph and "lerobot_dagger.envs.aloha.experts.base" in graph
+
+    done, path = set(), []
+
+    def visit(node):
+        if node in path:
+            raise AssertionError(f"import cycle: {' -> '.join(path[path.index(node) :] + [node])}")
+        if node in done:
+            return
+        path.append(node)
+        for target in sorted(graph[node]):
+            visit(target)
+        path.pop()
+        done.add(node)
+
+    for node in sorted(graph):
+        visit(node)

@@ -11,16 +11,17 @@ import mujoco
 import numpy as np
 import pytest
 
-from lerobot_dagger.envs import EPISODE_LENGTH, make_env
-from lerobot_dagger.envs.aloha.experts import ArmPhase, ExpertPhase, make_expert
-from lerobot_dagger.envs.aloha.tasks import START_ARM_POSE
+from lerobot_dagger.envs import EPISODE_LENGTH, TASKS, make_env, make_expert
+from lerobot_dagger.envs.aloha.experts import ArmPhase, ExpertPhase, InsertionExpert, TransferCubeExpert
+from lerobot_dagger.envs.aloha.robot import START_ARM_POSE
+from lerobot_dagger.schema import GRIPPER_DIMS
 
-TASKS = ("transfer_cube", "insertion")
+TASK_NAMES = tuple(TASKS)
 #: Index of each task's dropping arm's gripper in the 14-D action (right arm in both tasks).
-RIGHT_GRIPPER = 13
+RIGHT_GRIPPER = GRIPPER_DIMS[1]
 
 
-@pytest.fixture(scope="module", params=TASKS)
+@pytest.fixture(scope="module", params=TASK_NAMES)
 def task(request):
     return request.param
 
@@ -221,6 +222,9 @@ def test_bad_input_raises_clearly():
     for bad in ({"noise_std": -1.0}, {"delay_steps": 1.5}, {"skill": 0.0}, {"skill": 1.5}):
         with pytest.raises(ValueError):
             make_expert("insertion", **bad)
+    with pytest.raises(ValueError, match="InsertionExpert cannot label task 'transfer_cube'"):
+        InsertionExpert(TASKS["transfer_cube"])
+    assert isinstance(TransferCubeExpert(TASKS["transfer_cube"]), TASKS["transfer_cube"].expert)
     cube.close(), ins.close()
 
 

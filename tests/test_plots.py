@@ -44,7 +44,7 @@ def test_plot_runs_library(tmp_path):
     _check_png(out)
 
 
-def test_plot_cli_writes_png(tmp_path, capsys, monkeypatch):
+def test_plot_cli_writes_png(tmp_path):
     from lerobot_dagger.cli import main
 
     a = _write_run(tmp_path / "run_a", "dagger")

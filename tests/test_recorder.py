@@ -1,4 +1,5 @@
-"""DaggerRecorder on real LeRobotDataset v3 files: round trip, append, validation, crash safety, LeRobot's edit tools."""
+"""DaggerRecorder on real LeRobotDataset v3 files: round trip, append, validation, crash safety, LeRobot's edit
+tools."""
 
 from __future__ import annotations
 
@@ -11,40 +12,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fixtures import STATE_FEATURES as FEATS
+from fixtures import env_episodes, expert_window_frames, record
+from fixtures import load_stock as load
 
 from lerobot_dagger import schema
 from lerobot_dagger.errors import DatasetMismatchError, FrameValidationError
-from lerobot_dagger.recorder import DaggerRecorder, EpisodeMeta, episode_counts, recover
-from lerobot_dagger.rounds import read_episode_table
+from lerobot_dagger.provenance import EpisodeMeta, episode_counts, read_episode_table
+from lerobot_dagger.recorder import DaggerRecorder, WriterOptions
+from lerobot_dagger.recovery import recover
 
 HERE = Path(__file__).parent
-sys.path.insert(0, str(HERE))
-import _recorder_kill_helper as helper  # noqa: E402
-
-FEATS = helper.features()
 
 
 @pytest.fixture(scope="module")
 def env_frames():
     """Two short episodes of real env frames (30 steps each, expert in control for steps 10..19)."""
-    from lerobot_dagger.envs import make_env
-
-    env = make_env("transfer_cube", obs_type="state")
-    eps = [list(helper.frames(env, s)) for s in range(2)]
-    env.close()
-    return eps
-
-
-def record(rec, frames, **meta):
-    for f in frames:
-        rec.add_frame(f)
-    return rec.save_episode(EpisodeMeta(**meta))
-
-
-def load(root):
-    from lerobot.datasets import LeRobotDataset
-
-    return LeRobotDataset("local/t", root=root, video_backend="pyav")
+    return env_episodes(2)
 
 
 def test_create_append_roundtrip(tmp_path, env_frames):
@@ -104,7 +88,8 @@ def test_append_mismatch_is_refused_before_writing(tmp_path, env_frames):
     ],
 )
 def test_bad_frames_are_rejected_naming_the_key(tmp_path, env_frames, key, value, match):
-    with DaggerRecorder.create(tmp_path / "ds", repo_id="local/t", fps=50, features=FEATS, background=False) as rec:
+    with DaggerRecorder.create(tmp_path / "ds", repo_id="local/t", fps=50, features=FEATS,
+                               writer=WriterOptions(background=False)) as rec:
         rec.add_frame(env_frames[0][0])
         with pytest.raises(FrameValidationError, match=match):
             rec.add_frame({**env_frames[0][1], key: value})
@@ -114,7 +99,8 @@ def test_bad_frames_are_rejected_naming_the_key(tmp_path, env_frames, key, value
 
 
 def test_nan_allowed_where_the_schema_says_and_missing_keys(tmp_path, env_frames):
-    with DaggerRecorder.create(tmp_path / "ds", repo_id="local/t", fps=50, features=FEATS, background=False) as rec:
+    with DaggerRecorder.create(tmp_path / "ds", repo_id="local/t", fps=50, features=FEATS,
+                               writer=WriterOptions(background=False)) as rec:
         f = {**env_frames[0][0], "gate_score": np.array([np.nan], np.float32), "policy_action": np.full(14, np.nan)}
         rec.add_frame(f)  # NaN gate score / policy action are "absent", float64 is cast
         bad = dict(f)
@@ -129,9 +115,15 @@ def test_episode_counts_are_derived_and_checked(tmp_path, env_frames):
     iv = np.array([0, 1, 1, 0, 1, 0], bool)
     cs = np.array([0, 2, 2, 0, 3, 0])
     el = np.array([0, 1, 1, 1, 1, 0], bool)
-    assert episode_counts(iv, cs, el) == {"n_expert_labels": 4, "n_interventions": 2, "n_intervention_steps": 3,
-                                          "n_context_switches": 4, "expert_steps": 3}
-    with DaggerRecorder.create(tmp_path / "ds", repo_id="local/t", fps=50, features=FEATS, background=False) as rec:
+    assert episode_counts(iv, cs, el) == {
+        "n_expert_labels": 4,
+        "n_interventions": 2,
+        "n_intervention_steps": 3,
+        "n_context_switches": 4,
+        "expert_steps": 3,
+    }
+    with DaggerRecorder.create(tmp_path / "ds", repo_id="local/t", fps=50, features=FEATS,
+                               writer=WriterOptions(background=False)) as rec:
         for f in env_frames[0]:
             rec.add_frame(f)
         with pytest.raises(ValueError, match="n_interventions=3 but the frames give 1"):
@@ -164,13 +156,22 @@ def test_video_cameras_roundtrip(tmp_path):
     with DaggerRecorder.create(root, repo_id="local/t", fps=50, features=feats, task="cube") as rec:
         for _ in range(2):
             for _t in range(6):
-                rec.add_frame({
-                    "observation.state": rng.standard_normal(14), "observation.environment_state": rng.standard_normal(7),
-                    "observation.images.top": rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
-                    "action": rng.standard_normal(14), "intervention": False, "control_source": 0,
-                    "expert_labeled": False, "policy_action": rng.standard_normal(14),
-                    "expert_action": np.full(14, np.nan), "executed_action": rng.standard_normal(14),
-                    "gate_score": 0.1, "segment": 0})
+                rec.add_frame(
+                    {
+                        "observation.state": rng.standard_normal(14),
+                        "observation.environment_state": rng.standard_normal(7),
+                        "observation.images.top": rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
+                        "action": rng.standard_normal(14),
+                        "intervention": False,
+                        "control_source": 0,
+                        "expert_labeled": False,
+                        "policy_action": rng.standard_normal(14),
+                        "expert_action": np.full(14, np.nan),
+                        "executed_action": rng.standard_normal(14),
+                        "gate_score": 0.1,
+                        "segment": 0,
+                    }
+                )
             rec.save_episode()
     ds = load(root)
     assert ds.num_episodes == 2 and ds[8]["observation.images.top"].shape == (3, 48, 64)
@@ -201,10 +202,16 @@ def test_recover_rolls_back_an_uncommitted_episode(tmp_path, env_frames):
 def test_sigkill_keeps_saved_episodes(tmp_path, mode):
     from lerobot.datasets import LeRobotDataset
 
+    from lerobot_dagger.envs import make_env
+
     root = tmp_path / "kill"
-    proc = subprocess.Popen([sys.executable, str(HERE / "_recorder_kill_helper.py"), str(root), "2", mode],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            env={**os.environ, "PYTHONPATH": str(HERE)})
+    proc = subprocess.Popen(
+        [sys.executable, str(HERE / "recorder_kill_helper.py"), str(root), "2", mode],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(HERE)},
+    )
     try:
         line = proc.stdout.readline()
         assert line.startswith("READY 2"), line
@@ -217,7 +224,7 @@ def test_sigkill_keeps_saved_episodes(tmp_path, mode):
     with DaggerRecorder.open(root, features=FEATS, fps=50) as rec:  # recovers, then appends
         n = rec._next_episode
         assert n in ((2, 3) if mode == "mid_save" else (2,))
-        for f in helper.frames(__import__("lerobot_dagger.envs", fromlist=["make_env"]).make_env("transfer_cube"), 5):
+        for f in expert_window_frames(make_env("transfer_cube"), 5):
             rec.add_frame(f)
         rec.save_episode(EpisodeMeta(round=2))
     ds = LeRobotDataset("local/kill", root=root, video_backend="pyav")
@@ -247,11 +254,13 @@ def test_direct_writer_writes_what_lerobot_writes(tmp_path, env_frames):
     roots = {}
     for direct in (True, False):
         root = roots[direct] = tmp_path / f"direct_{direct}"
-        with DaggerRecorder.create(root, repo_id="local/t", fps=50, features=FEATS, task="cube",
-                                   direct_writer=direct) as rec:
+        with DaggerRecorder.create(
+            root, repo_id="local/t", fps=50, features=FEATS, task="cube", writer=WriterOptions(direct_writer=direct)
+        ) as rec:
             record(rec, eps[0])
             record(rec, eps[1])
-        with DaggerRecorder.open(root, direct_writer=direct) as rec:  # resumed: new files, running stats
+        # resumed: new files, running stats
+        with DaggerRecorder.open(root, writer=WriterOptions(direct_writer=direct)) as rec:
             record(rec, eps[2], round=1)
     a, b = roots[True], roots[False]
     files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
@@ -268,7 +277,7 @@ def test_direct_writer_writes_what_lerobot_writes(tmp_path, env_frames):
 def test_episode_stats_equal_lerobot_compute_episode_stats():
     from lerobot.datasets.compute_stats import compute_episode_stats
 
-    from lerobot_dagger.recorder import episode_stats
+    from lerobot_dagger.lerobot_compat.stats import episode_stats
 
     for seed in range(12):
         rng = np.random.default_rng(seed)
@@ -281,11 +290,20 @@ def test_episode_stats_equal_lerobot_compute_episode_stats():
         if seed % 2 == 0:
             x[rng.random((n, 14)) < 0.3] = np.nan
             x[:, 5] = np.nan
-        for k, v in {"vec": x, "vec2": x[:, :7].copy() * 3, "sc": x[:, 0].copy(), "flag": rng.random(n) < 0.3,
-                     "int": np.cumsum(rng.integers(0, 3, n)), "const": np.full(n, 7), "timestamp": np.arange(n) / 50}.items():
+        for k, v in {
+            "vec": x,
+            "vec2": x[:, :7].copy() * 3,
+            "sc": x[:, 0].copy(),
+            "flag": rng.random(n) < 0.3,
+            "int": np.cumsum(rng.integers(0, 3, n)),
+            "const": np.full(n, 7),
+            "timestamp": np.arange(n) / 50,
+        }.items():
             data[k] = v
-            feats[k] = {"dtype": {"b": "bool", "i": "int64"}.get(v.dtype.kind, "float32"),
-                        "shape": (v.shape[1],) if v.ndim == 2 else (1,)}
+            feats[k] = {
+                "dtype": {"b": "bool", "i": "int64"}.get(v.dtype.kind, "float32"),
+                "shape": (v.shape[1],) if v.ndim == 2 else (1,),
+            }
         ref, got = compute_episode_stats(data, feats), episode_stats(data, feats)
         assert list(ref) == list(got)
         for f in ref:
@@ -293,4 +311,8 @@ def test_episode_stats_equal_lerobot_compute_episode_stats():
             for s in ref[f]:
                 r, g = np.asarray(ref[f][s]), np.asarray(got[f][s])
                 assert r.dtype == g.dtype and r.shape == g.shape, (seed, f, s)
-                assert np.array_equal(r, g, equal_nan=True) and np.array_equal(np.signbit(r), np.signbit(g)), (seed, f, s)
+                assert np.array_equal(r, g, equal_nan=True) and np.array_equal(np.signbit(r), np.signbit(g)), (
+                    seed,
+                    f,
+                    s,
+                )

@@ -145,11 +145,12 @@ def test_registry_and_cli_selection():
 
 def test_dart_demo_episode_records_clean_labels_and_noisy_execution():
     """Through the real collection loop: `action` = `expert_action` (clean), `executed_action` = it + the noise."""
-    from lerobot_dagger.collect import ExpertSpec, SceneConfig, run_episode
+    from lerobot_dagger.config import ExpertSettings, SceneSettings
+    from lerobot_dagger.rollout import run_episode
     from lerobot_dagger.schema import ARM_JOINT_DIMS
 
-    scene = SceneConfig(episode_length=30)
-    env, expert = scene.make_env(), ExpertSpec().make("transfer_cube")
+    scene = SceneSettings(episode_length=30)
+    env, expert = scene.make_env(), ExpertSettings().make("transfer_cube")
     strategy = make_strategy(BCConfig(execution_noise_std=0.02), 0)
     frames = run_episode(env, 5, strategy=strategy, expert=expert, features=scene.features(False)).frames
     again = run_episode(env, 5, strategy=strategy, expert=expert, features=scene.features(False)).frames

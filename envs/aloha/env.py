@@ -15,86 +15,41 @@ Action (14,): per arm (left then right) 6 absolute joint positions (rad) and a n
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from lerobot_dagger.errors import SimulationUnstableError
-from lerobot_dagger.envs.aloha.scene import CAMERAS, RenderSettings, SceneRenderer, load_model
-from lerobot_dagger.envs.aloha.tasks import (
-    MAX_REWARD_STAGE,
+from lerobot_dagger.envs.aloha.robot import (
     N_ARM_QPOS,
     START_ARM_POSE,
-    get_task,
+    action_limits,
+    action_to_ctrl,
+    agent_vector,
     normalize_gripper_position,
     normalize_gripper_velocity,
-    unnormalize_gripper_position,
 )
+from lerobot_dagger.envs.aloha.scene import CAMERAS, RenderSettings, SceneRenderer, load_model
+from lerobot_dagger.envs.aloha.sim_state import STATE_SPEC, SimState
+from lerobot_dagger.envs.aloha.tasks import MAX_REWARD_STAGE
+from lerobot_dagger.envs.registry import get_task
+from lerobot_dagger.errors import SimulationUnstableError
+from lerobot_dagger.schema import ACTION_DIM
 
 OBS_TYPES = ("state", "pixels", "pixels_agent_pos")
 CONTROL_DT = 0.02  # s, 50 Hz
-ACTION_DIM = 14
-#: Index of each arm's gripper in the 14-D action / agent_pos vectors.
-GRIPPER_INDICES = (6, 13)
-# Which physics quantities a snapshot holds: everything that determines the next step (incl. solver warm start).
-_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 OUT_OF_RANGE_MODES = ("clip", "error")
 # Reset options: ours, plus the flag LeRobot's `lerobot_eval.rollout` passes to every env (a marker for its own
 # wrappers; nothing for the env to do).
 _RESET_OPTIONS = {"environment_state", "lerobot_new_rollout"}
 
 
-@dataclass(frozen=True)
-class SimState:
-    """A complete, copyable snapshot of one env's simulation.
-
-    Attributes:
-        task: task name ('transfer_cube' / 'insertion'); a state only restores into an env of the same task.
-        step: control steps since reset.
-        qpos: (nq,) generalized positions: 16 arm values (6 joints + 2 finger slides per arm) then 7 per object.
-        qvel: (nv,) generalized velocities.
-        physics: MuJoCo's full integration state (`mj_getState(..., mjSTATE_INTEGRATION)`): time, qpos, qvel,
-            actuator state, controls, applied forces and the solver warm start; restoring it is bit-exact.
-    """
-
-    task: str
-    step: int
-    qpos: np.ndarray = field(repr=False)
-    qvel: np.ndarray = field(repr=False)
-    physics: np.ndarray = field(repr=False)
-
-    def __post_init__(self):
-        for name in ("qpos", "qvel", "physics"):
-            value = np.array(getattr(self, name), dtype=np.float64)  # own copy, read-only: snapshots never alias
-            value.flags.writeable = False
-            object.__setattr__(self, name, value)
-
-    @property
-    def environment_state(self) -> np.ndarray:
-        """Object poses: qpos after the two arms."""
-        return self.qpos[N_ARM_QPOS:]
-
-
-def _agent_vector(q: np.ndarray, gripper_fn) -> np.ndarray:
-    """(nq,) arm qpos/qvel → (14,) agent vector: 6 joints + normalized left finger slide, per arm."""
-    return np.concatenate([q[0:6], [gripper_fn(q[6])], q[8:14], [gripper_fn(q[14])]])
-
-
-def action_to_ctrl(action: np.ndarray) -> np.ndarray:
-    """(14,) agent action → (16,) actuator controls (the finger pair of each gripper moves symmetrically)."""
-    left_g = unnormalize_gripper_position(action[6])
-    right_g = unnormalize_gripper_position(action[13])
-    return np.concatenate([action[0:6], [left_g, -left_g], action[7:13], [right_g, -right_g]])
-
-
 class AlohaEnv(gym.Env):
-    """ALOHA bimanual scene (`transfer_cube` or `insertion`).
+    """ALOHA bimanual scene of one registered task (`lerobot_dagger.envs.registry.TASKS`).
 
     Args:
-        task: 'transfer_cube' or 'insertion'.
+        task: task name ('transfer_cube', 'insertion'); `self.task` is its `TaskSpec`.
         obs_type: 'state' → {agent_pos (14,), agent_vel (14,), environment_state (7,|14,)};
             'pixels' → {camera: (H, W, 3) uint8}; 'pixels_agent_pos' → {pixels: {camera: ...}, agent_pos}.
             Keys are gym-aloha's, so LeRobot's aloha feature map applies.
@@ -143,7 +98,7 @@ class AlohaEnv(gym.Env):
         self.out_of_range = out_of_range
         self.observation_height, self.observation_width = int(observation_height), int(observation_width)
 
-        self.model = load_model(self.task.name)
+        self.model = load_model(self.task.mjcf)
         self.data = mujoco.MjData(self.model)
         self.n_substeps = int(round(CONTROL_DT / self.model.opt.timestep))
         self._renderer = SceneRenderer(
@@ -159,21 +114,14 @@ class AlohaEnv(gym.Env):
 
     # ----------------------------------------------------------------------------------------------- spaces
     def _make_action_space(self) -> spaces.Box:
-        # The real limits: arm joints from the position actuators' ctrlrange, grippers from the finger actuators'
-        # ctrlrange expressed as normalized openings.
-        ctrl_range = self.model.actuator_ctrlrange  # (16, 2): left 6 + 2 fingers, right 6 + 2 fingers
-        low = np.empty(ACTION_DIM)
-        high = np.empty(ACTION_DIM)
-        for arm, (a0, g) in enumerate(((0, 6), (8, 13))):
-            a = slice(7 * arm, 7 * arm + 6)
-            low[a], high[a] = ctrl_range[a0 : a0 + 6, 0], ctrl_range[a0 : a0 + 6, 1]
-            low[g], high[g] = normalize_gripper_position(ctrl_range[a0 + 6])
+        # The real limits: arm joints from the position actuators' ctrlrange, grippers from the finger actuators'.
+        low, high = action_limits(self.model)
         return spaces.Box(low=low.astype(np.float32), high=high.astype(np.float32), dtype=np.float32)
 
     def _make_observation_space(self) -> spaces.Dict:
         vec = spaces.Box(-np.inf, np.inf, shape=(ACTION_DIM,), dtype=np.float64)
         image = spaces.Box(0, 255, shape=(self.observation_height, self.observation_width, 3), dtype=np.uint8)
-        pixels = spaces.Dict({cam: image for cam in self.cameras})
+        pixels = spaces.Dict(dict.fromkeys(self.cameras, image))
         if self.obs_type == "state":
             env_state = spaces.Box(-np.inf, np.inf, shape=(self.task.env_state_dim,), dtype=np.float64)
             return spaces.Dict({"agent_pos": vec, "agent_vel": vec, "environment_state": env_state})
@@ -197,9 +145,9 @@ class AlohaEnv(gym.Env):
         if "environment_state" in options:
             env_state = self._validate_env_state(options["environment_state"])
         elif seed is not None:
-            env_state = self.task.sample_env_state(np.random.RandomState(seed))
+            env_state = self.task.behaviour.sample_env_state(np.random.RandomState(seed))
         else:
-            env_state = self.task.sample_env_state(self.np_random)
+            env_state = self.task.behaviour.sample_env_state(self.np_random)
 
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[:N_ARM_QPOS] = START_ARM_POSE
@@ -240,8 +188,8 @@ class AlohaEnv(gym.Env):
     # -------------------------------------------------------------------------------------- state snapshots
     def get_state(self) -> SimState:
         """A complete snapshot of the simulation (see `SimState`)."""
-        physics = np.empty(mujoco.mj_stateSize(self.model, _STATE_SPEC))
-        mujoco.mj_getState(self.model, self.data, physics, _STATE_SPEC)
+        physics = np.empty(mujoco.mj_stateSize(self.model, STATE_SPEC))
+        mujoco.mj_getState(self.model, self.data, physics, STATE_SPEC)
         return SimState(self.task.name, self._step_count, self.data.qpos, self.data.qvel, physics)
 
     def set_state(self, state: SimState) -> dict:
@@ -250,10 +198,10 @@ class AlohaEnv(gym.Env):
             raise TypeError(f"set_state expects a SimState from get_state(), got {type(state).__name__}")
         if state.task != self.task.name:
             raise ValueError(f"State is of task {state.task!r}, this env is {self.task.name!r}")
-        expected = mujoco.mj_stateSize(self.model, _STATE_SPEC)
+        expected = mujoco.mj_stateSize(self.model, STATE_SPEC)
         if state.physics.shape != (expected,):
             raise ValueError(f"State physics vector has shape {state.physics.shape}, expected ({expected},)")
-        mujoco.mj_setState(self.model, self.data, state.physics, _STATE_SPEC)
+        mujoco.mj_setState(self.model, self.data, state.physics, STATE_SPEC)
         mujoco.mj_forward(self.model, self.data)
         self._step_count = state.step
         return self._observation()
@@ -301,11 +249,11 @@ class AlohaEnv(gym.Env):
             )
 
     def _info(self) -> dict:
-        stage = self.task.reward_stage(self.model, self.data)
+        stage = self.task.behaviour.reward_stage(self.model, self.data)
         return {"is_success": stage == MAX_REWARD_STAGE, "reward_stage": stage}
 
     def _agent_pos(self) -> np.ndarray:
-        return _agent_vector(self.data.qpos, normalize_gripper_position)
+        return agent_vector(self.data.qpos, normalize_gripper_position)
 
     def _pixels(self) -> dict[str, np.ndarray]:
         return {cam: self._renderer.render(self.data, cam) for cam in self.cameras}
@@ -314,7 +262,7 @@ class AlohaEnv(gym.Env):
         if self.obs_type == "state":
             return {
                 "agent_pos": self._agent_pos(),
-                "agent_vel": _agent_vector(self.data.qvel, normalize_gripper_velocity),
+                "agent_vel": agent_vector(self.data.qvel, normalize_gripper_velocity),
                 "environment_state": self.data.qpos[N_ARM_QPOS:].copy(),
             }
         if self.obs_type == "pixels":

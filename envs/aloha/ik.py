@@ -6,16 +6,15 @@ it is given (no warm start carried between calls), so an expert built on it stay
 
 Frames and units: positions in metres in the world frame, orientations as (3, 3) rotation matrices
 (world-from-gripper). The *tool point* is a point fixed in each `gripper_link` body, `TOOL_OFFSET` along its
-local x axis (the fingers span 0.064-0.154 m along that axis and close along local y, see
-the project's measured scene facts); targets are expressed for the tool point and converted to `gripper_link`
-targets here.
+local x axis (between the fingers, which close along local y); targets are expressed for the tool point and
+converted to `gripper_link` targets here.
 
 The problem is the one a mink `FrameTask` per gripper link + weak `PostureTask` + `ConfigurationLimit` QP poses
 (same costs, same Levenberg-Marquardt damping, one full step per iteration), solved per arm as a 6x6 linear
 system with the joint bounds as a small active set: each arm's 6 joints affect only its own gripper link and
 the posture cost is diagonal, so the two arms decouple; errors are world-frame (position difference and
 rotation vector), which equals mink's body twist to first order for the few-centimetre targets the experts
-send. About 20x cheaper than the generic QP (no qpsolvers / per-task Python overhead): ~0.05 ms per solve.
+send. Much cheaper than the generic QP (no qpsolvers / per-task Python overhead).
 """
 
 from __future__ import annotations
@@ -25,14 +24,10 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from lerobot_dagger.envs.aloha.tasks import N_ARM_QPOS
+from lerobot_dagger.envs.aloha.robot import ARM_QPOS, ARMS, N_ARM_QPOS, START_ARM_POSE
 
-#: Arm names in action order (left arm first).
-ARMS = ("left", "right")
 #: Tool point in each gripper_link's frame (m): between the fingers, 0.13 m along local x.
 TOOL_OFFSET = np.array([0.13, 0.0, 0.0])
-#: qpos indices of each arm's 6 joints (the 2 finger slides follow them).
-ARM_QPOS = {"left": np.arange(0, 6), "right": np.arange(8, 14)}
 
 
 def gripper_body(arm: str) -> str:
@@ -50,8 +45,8 @@ class IKSettings:
         roll -π, wrist rotate +π at its limit) from which it cannot reach yawed targets. Rolls of the gripper
         about its pointing axis go to wrist rotate.
     wrist_rotate_posture_cost: posture cost of wrist rotate (default: the weak `posture_cost`, so that rolls
-        such as the transfer-cube left arm's 90° are free; the insertion expert raises it, which measurably
-        helps its peg alignment: 35/40 vs 21/30 successes).
+        such as the transfer-cube left arm's 90° are free; the insertion expert raises it, which helps it keep
+        the peg aligned).
     iterations: linear solves per call; each integrates a full step (dt = 1), two are enough for targets a
         few centimetres away.
     damping: Levenberg-Marquardt damping of the QP (regularizes near singularities).
@@ -129,8 +124,6 @@ class BimanualIK:
         self.settings = settings
         self.data = mujoco.MjData(model)
         if posture is None:
-            from lerobot_dagger.envs.aloha.tasks import START_ARM_POSE
-
             posture = model.qpos0.copy()
             posture[:N_ARM_QPOS] = START_ARM_POSE
         posture = np.asarray(posture, dtype=np.float64)

@@ -16,12 +16,6 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-#: Task name → gym-aloha MJCF file (joint-position control variants).
-TASK_XML = {
-    "transfer_cube": "bimanual_viperx_transfer_cube.xml",
-    "insertion": "bimanual_viperx_insertion.xml",
-}
-
 #: Cameras defined by the scenes. `top`, `angle`, `front_close` are fixed; the wrist cameras ride on the grippers.
 CAMERAS = ("top", "angle", "front_close", "left_wrist", "right_wrist")
 
@@ -37,11 +31,12 @@ def gym_aloha_assets_dir() -> Path:
     return assets
 
 
-def load_model(task: str) -> mujoco.MjModel:
-    """Compile the MuJoCo model of `task` ('transfer_cube' or 'insertion') from gym-aloha's MJCF."""
-    if task not in TASK_XML:
-        raise ValueError(f"Unknown task {task!r}; expected one of {sorted(TASK_XML)}")
-    return mujoco.MjModel.from_xml_path(str(gym_aloha_assets_dir() / TASK_XML[task]))
+def load_model(mjcf: str) -> mujoco.MjModel:
+    """Compile one of gym-aloha's MJCF files (a `TaskSpec.mjcf`, e.g. 'bimanual_viperx_transfer_cube.xml')."""
+    path = gym_aloha_assets_dir() / mjcf
+    if not path.is_file():
+        raise FileNotFoundError(f"gym-aloha has no MJCF file {mjcf!r} (looked in {path.parent})")
+    return mujoco.MjModel.from_xml_path(str(path))
 
 
 @dataclass(frozen=True)
@@ -49,10 +44,10 @@ class RenderSettings:
     """Visual quality of offscreen frames, tuned by default for software rendering (Mesa EGL).
 
     Attributes:
-        shadows, reflections, multisampling: off by default (together ~7x faster per frame).
+        shadows, reflections, multisampling: off by default (each costs a software rasterizer a lot per frame).
         mesh_cell: vertex-clustering cell (m) of the render-only mesh simplification; 0 renders the full meshes.
-            At 3 mm the arms keep ~1/4 of their 60k triangles (software rasterizers pay per triangle) and frames
-            differ from full detail by < 0.5 grey levels on average.
+            Software rasterizers pay per triangle; the default cell removes most of the arms' triangles with no
+            visible change to the frames.
     """
 
     shadows: bool = False

@@ -1,6 +1,8 @@
-"""The two ALOHA tasks: initial-state sampling, contact-based reward stages and success, as in gym-aloha.
+"""Behaviour of the two ALOHA tasks: initial-state sampling, contact-based reward stages and success, as in
+gym-aloha.
 
-Everything here is a pure function of a model/data pair or of a random generator: no module state.
+Everything here is a pure function of a model/data pair or of a random generator: no module state. The tasks'
+static facts live in `lerobot_dagger.envs.registry`.
 """
 
 from __future__ import annotations
@@ -10,16 +12,6 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-# Arm start pose (qpos of both 8-DoF arms: 6 joints + 2 finger slides each), as in gym-aloha / ACT.
-START_ARM_POSE = np.array(
-    [0, -0.96, 1.16, 0, -0.3, 0, 0.02239, -0.02239, 0, -0.96, 1.16, 0, -0.3, 0, 0.02239, -0.02239], dtype=np.float64
-)
-N_ARM_QPOS = 16
-
-# Puppet gripper finger-slide range used to (un)normalize the 14-D gripper action / state, as in gym-aloha.
-GRIPPER_POSITION_OPEN = 0.05800
-GRIPPER_POSITION_CLOSE = 0.01844
-
 #: Highest reward stage; reaching it is success.
 MAX_REWARD_STAGE = 4
 
@@ -27,43 +19,32 @@ LEFT_FINGER = "vx300s_left/10_left_gripper_finger"
 RIGHT_FINGER = "vx300s_right/10_right_gripper_finger"
 
 
-def normalize_gripper_position(x):
-    """Finger slide position (m) → normalized gripper opening (0 closed, 1 open)."""
-    return (x - GRIPPER_POSITION_CLOSE) / (GRIPPER_POSITION_OPEN - GRIPPER_POSITION_CLOSE)
-
-
-def unnormalize_gripper_position(x):
-    """Normalized gripper opening → finger slide position (m)."""
-    return x * (GRIPPER_POSITION_OPEN - GRIPPER_POSITION_CLOSE) + GRIPPER_POSITION_CLOSE
-
-
-def normalize_gripper_velocity(x):
-    return x / (GRIPPER_POSITION_OPEN - GRIPPER_POSITION_CLOSE)
-
-
 def _contact_pairs(model: mujoco.MjModel, data: mujoco.MjData) -> set[tuple[str, str]]:
     # Ordered (geom1, geom2) name pairs, exactly the test gym-aloha's reward uses.
     con = data.contact
     return {
-        (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(g1)), mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(g2)))
+        (
+            mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(g1)),
+            mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(g2)),
+        )
         for g1, g2 in zip(con.geom1[: data.ncon], con.geom2[: data.ncon], strict=True)
     }
 
 
 @dataclass(frozen=True)
 class AlohaTask:
-    """Static description of one task; subclasses implement sampling and reward."""
+    """What a task does in the sim: where its objects start and how far it has got; stateless.
 
-    name: str
-    #: Short instruction, stored as the LeRobot dataset task string.
-    instruction: str
-    #: Size of the object part of qpos (free joints: 7 per object).
-    env_state_dim: int
+    The task's static facts (name, MJCF file, object-state size, instruction, ...) are its
+    `lerobot_dagger.envs.registry.TaskSpec`, which holds one of these as `behaviour`.
+    """
 
     def sample_env_state(self, rng: np.random.RandomState | np.random.Generator) -> np.ndarray:
+        """Initial object poses (7 per object: x, y, z, qw, qx, qy, qz) drawn from `rng`."""
         raise NotImplementedError
 
     def reward_stage(self, model: mujoco.MjModel, data: mujoco.MjData) -> int:
+        """Reward stage 0..MAX_REWARD_STAGE of a forward-computed state (MAX_REWARD_STAGE is success)."""
         raise NotImplementedError
 
 
@@ -122,19 +103,3 @@ class InsertionTask(AlohaTask):
         if pin:
             stage = 4
         return stage
-
-
-TASKS: dict[str, AlohaTask] = {
-    "transfer_cube": TransferCubeTask("transfer_cube", "Transfer the cube from the right gripper to the left", 7),
-    "insertion": InsertionTask("insertion", "Insert the peg into the socket", 14),
-}
-
-
-def get_task(name: str) -> AlohaTask:
-    if name not in TASKS:
-        import difflib
-
-        hint = difflib.get_close_matches(name, TASKS, n=1)
-        extra = f" Did you mean {hint[0]!r}?" if hint else ""
-        raise ValueError(f"Unknown task {name!r}; expected one of {sorted(TASKS)}.{extra}")
-    return TASKS[name]

@@ -111,7 +111,8 @@ def make_strategy(config: StrategyConfig, round_index: int) -> Strategy:
     """The strategy of `config` for round `round_index` (1-based for corrective rounds, 0 for demos)."""
     if type(config) not in _IMPLEMENTATIONS:
         raise ConfigError(
-            f"No strategy implementation for {type(config).__name__}; known: {sorted(StrategyConfig.get_known_choices())}"
+            f"No strategy implementation for {type(config).__name__}; known: "
+                f"{sorted(StrategyConfig.get_known_choices())}"
         )
     return _IMPLEMENTATIONS[type(config)](config, round_index)
 

@@ -36,7 +36,10 @@ class DAggerConfig(StrategyConfig):
         require(self.schedule in SCHEDULES, f"strategy.schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         require(self.slope >= 0.0, f"strategy.slope must be >= 0, got {self.slope}")
         require(0.0 < self.decay <= 1.0, f"strategy.decay must be in (0, 1], got {self.decay}")
-        require(0.0 <= self.beta_min <= self.beta, f"strategy.beta_min must be in [0, beta={self.beta}], got {self.beta_min}")
+        require(
+            0.0 <= self.beta_min <= self.beta,
+            f"strategy.beta_min must be in [0, beta={self.beta}], got {self.beta_min}",
+        )
 
     def beta_at(self, round_index: int) -> float:
         """β of corrective round `round_index` (≥ 1)."""

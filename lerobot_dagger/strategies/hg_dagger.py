@@ -35,14 +35,19 @@ class HGDAggerConfig(StrategyConfig):
     min_takeover_steps: int = 10
 
     def validate(self) -> None:
-        require(math.isfinite(self.threshold) and self.threshold > 0, f"strategy.threshold must be > 0, got {self.threshold}")
+        require(
+            math.isfinite(self.threshold) and self.threshold > 0,
+            f"strategy.threshold must be > 0, got {self.threshold}",
+        )
         require(
             0 < self.release_threshold <= self.threshold,
             f"strategy.release_threshold must be in (0, threshold={self.threshold}], got {self.release_threshold}",
         )
         for name in ("window", "release_window"):
             require(getattr(self, name) >= 1, f"strategy.{name} must be >= 1, got {getattr(self, name)}")
-        require(self.min_takeover_steps >= 0, f"strategy.min_takeover_steps must be >= 0, got {self.min_takeover_steps}")
+        require(
+            self.min_takeover_steps >= 0, f"strategy.min_takeover_steps must be >= 0, got {self.min_takeover_steps}"
+        )
 
 
 @register_strategy(HGDAggerConfig)
@@ -68,5 +73,7 @@ class HGDAggerStrategy(Strategy):
             if self._takeover_steps >= cfg.min_takeover_steps and self._below >= cfg.release_window:
                 self.expert_in_control, self._above = False, 0
         if self.expert_in_control:
-            return Decision(ControlSource.EXPERT, labeled=True, intervention=True, gate_score=score, segment=Segment.RECOVERY)
+            return Decision(
+                ControlSource.EXPERT, labeled=True, intervention=True, gate_score=score, segment=Segment.RECOVERY
+            )
         return Decision(ControlSource.POLICY, labeled=False, gate_score=score)

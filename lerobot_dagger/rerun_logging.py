@@ -1,11 +1,8 @@
-"""Rerun views of DAgger episodes: who acted, what the policy proposed, what the expert said, and the gate.
+"""Logging DAgger episodes to rerun: who acted, what the policy proposed, what the expert said, and the gate.
 
-Two entry points share one entity layout, one blueprint and one frame-logging function
-(`EpisodeLogger.log_frame`), so a recorded episode looks the same offline as it did live:
-
-* `visualize(root, episode=N | round=R, save=path)` / `lerobot-dagger viz DATASET ...`: replays a recorded
-  dataset (spawns the viewer, or writes an `.rrd` when `--save` is given or there is no display).
-* `LiveView(app_id, save_path, spawn)`: logs frames as they are recorded by the collection / DAgger loop.
+One entity layout, one blueprint (`build_blueprint`) and one frame logger (`EpisodeLogger.log_frame`), shared by
+the dataset replay (`lerobot_dagger.dataset_view.visualize`) and `LiveView(app_id, save_path, spawn)`, which logs
+frames as the collection / DAgger loop records them; so an episode looks the same offline as it did live.
 
 Entity layout (all scalars are float64 in rerun; joint values in the dataset's units, i.e. rad / gripper units):
 
@@ -45,19 +42,18 @@ import math
 import os
 import re
 import sys
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
-from lerobot_dagger.errors import DatasetNotFoundError, EpisodeNotFoundError, MissingFeaturesError
+from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.schema import (
     CONTROL_SOURCE,
-    DAGGER_KEYS,
-    DAGGER_ROUND,
     EXECUTED_ACTION,
     EXPERT_ACTION,
     EXPERT_LABELED,
@@ -72,9 +68,8 @@ from lerobot_dagger.schema import (
 
 logger = logging.getLogger(__name__)
 
-OBS_STATE = "observation.state"
-OBS_ENV_STATE = "observation.environment_state"
-OBS_IMAGES_PREFIX = "observation.images."
+#: Key prefix of camera images in a frame / dataset (`observation.images.<cam>`).
+IMAGES_PREFIX = f"{OBS_IMAGES}."
 
 # Entity paths (the contract between the logger and the blueprint; tests read them back).
 CAMERA = "camera"
@@ -142,9 +137,9 @@ def threshold_params(params: Mapping[str, Any] | None) -> dict[str, float]:
     for key, value in (params or {}).items():
         if isinstance(value, Mapping):
             out.update({f"{key}.{k}": v for k, v in threshold_params(value).items()})
-        elif isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_)):
-            if _THRESHOLD_NAME.search(str(key)) and math.isfinite(float(value)):
-                out[str(key)] = float(value)
+        elif (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+              and _THRESHOLD_NAME.search(str(key)) and math.isfinite(float(value))):
+            out[str(key)] = float(value)
     return out
 
 
@@ -226,6 +221,7 @@ class EpisodeLogger:
         rec: the recording stream to log into.
         motor_names: the names of the 14 joints (per-joint entities).
         fps: frames per second, for the `timestamp` timeline (None: no timestamp timeline).
+        flush_every: send the buffered scalars every this many frames (None: only at `end_episode` / `flush`).
     """
 
     def __init__(self, rec: rr.RecordingStream, motor_names: Sequence[str] = MOTOR_NAMES, fps: float | None = None,
@@ -236,9 +232,8 @@ class EpisodeLogger:
         self.flush_every = flush_every
         self.index = 0  # running global index (live); replays pass the dataset's own index
         self._styled: set[str] = set()
-        # Scalar rows are buffered and sent as columns: one `rec.log` costs ~0.1-0.5 ms and a frame has ~70
-        # scalars, too slow for 50 Hz live logging; `send_columns` per entity amortises that over many frames.
-        # path → (rows of (frame_index, index, value)), clears kept apart (they are a different archetype).
+        # Scalars are buffered and sent as columns (`send_columns` per entity): a `rec.log` per scalar is too slow
+        # for 50 Hz. path → rows of (frame_index, index, value); clears apart (a different archetype).
         self._rows: dict[str, list[tuple[int, int, float]]] = {}
         self._clears: dict[str, list[tuple[int, int]]] = {}
         self._unflushed = 0
@@ -247,7 +242,7 @@ class EpisodeLogger:
 
     # ---- styling: static, once per entity, so both paths look identical
     def _style(self, path: str, make: Any) -> None:
-        # `make` builds the archetype lazily: constructing one costs ~50 µs, too much to do per frame.
+        # `make` builds the archetype lazily: constructing one per frame is too slow.
         if path not in self._styled:
             self.rec.log(path, make(), static=True)
             self._styled.add(path)
@@ -353,7 +348,8 @@ class EpisodeLogger:
         self._log_text()
         info = [f"round {self._meta['round']}"] if self._meta.get("round") is not None else []
         info += [str(self._meta["strategy"])] if self._meta.get("strategy") else []
-        self._event(f"episode {self._meta.get('episode_index', '?')} started" + (f" ({', '.join(info)})" if info else ""))
+        details = f" ({', '.join(info)})" if info else ""
+        self._event(f"episode {self._meta.get('episode_index', '?')} started{details}")
 
     def log_frame(self, frame: Mapping[str, Any], frame_index: int | None = None, index: int | None = None) -> None:
         """Log one frame (the dict the recorder gets) at `frame_index` within the episode / `index` overall.
@@ -371,57 +367,86 @@ class EpisodeLogger:
         if index is not None:
             self.index = int(index)
         self._set_time(self.frame_index, self.index)
-        on: set[str] = set()
+        on: set[str] = set()  # entities with a value on this frame
+        self._log_images(frame)
+        self._log_joints(frame, on)
+        source, intervention, labeled = self._log_control(frame, on)
+        self._log_gate(frame, on)
+        self._count(source, intervention, labeled)
+        self._on = on
+        self.frame_index += 1
+        self.index += 1
+        self._unflushed += 1
+        if self.flush_every and self._unflushed >= self.flush_every:
+            self.flush()
 
+    def _log_images(self, frame: Mapping[str, Any]) -> None:
         for key, value in frame.items():
-            if key.startswith(OBS_IMAGES_PREFIX) and value is not None:
+            if key.startswith(IMAGES_PREFIX) and value is not None:
                 img = np.asarray(value)
                 if img.ndim == 3 and img.shape[0] in (1, 3) and img.shape[-1] not in (1, 3):
                     img = np.transpose(img, (1, 2, 0))  # CHW → HWC
                 if img.dtype != np.uint8:
                     img = (np.clip(img, 0.0, 1.0) * 255).astype(np.uint8)
-                self.rec.log(f"{CAMERA}/{key[len(OBS_IMAGES_PREFIX):]}", rr.Image(img))
+                self.rec.log(f"{CAMERA}/{key[len(IMAGES_PREFIX) :]}", rr.Image(img))
 
-        # Per-joint overlays.
+    def _log_joints(self, frame: Mapping[str, Any], on: set[str]) -> None:
+        """Per-joint overlays of state / executed / policy / expert, and the environment state."""
         series = {name: _vector(frame.get(key)) for name, (key, _, _) in JOINT_SERIES.items()}
         for j, joint in enumerate(self.motor_names):
             for name, (_, color, width) in JOINT_SERIES.items():
                 vec = series[name]
                 path = f"{JOINTS}/{joint}/{name}"
-                self._style(path, lambda: rr.SeriesLines(colors=[color], widths=[width], names=[name]))
+                self._style(path, lambda c=color, w=width, n=name: rr.SeriesLines(colors=[c], widths=[w], names=[n]))
                 self._log_or_clear(path, float(vec[j]) if vec is not None and j < vec.size else None, on)
         env = _vector(frame.get(OBS_ENV_STATE))
         if env is not None:
             self.rec.log(ENV_STATE, rr.Scalars(env))
 
-        # Control timeline.
+    def _log_control(self, frame: Mapping[str, Any], on: set[str]) -> tuple[int | None, bool, bool]:
+        """The control timeline; returns (control source or None, intervention, expert-labeled)."""
         intervention = bool(_scalar(frame.get(INTERVENTION), 0.0))
-        self._style(f"{CONTROL}/intervention", lambda: rr.SeriesLines(colors=[(214, 39, 40)], widths=[1.5], names=["intervention"]))
+        self._style(
+            f"{CONTROL}/intervention",
+            lambda: rr.SeriesLines(colors=[(214, 39, 40)], widths=[1.5], names=["intervention"]),
+        )
         self._push(f"{CONTROL}/intervention", float(intervention))
         src = _scalar(frame.get(CONTROL_SOURCE))
         source = int(src) if math.isfinite(src) else None
         for s in ControlSource:
             path = f"{CONTROL}/source/{s.name.lower()}"
-            self._style(path, lambda: rr.SeriesLines(colors=[SOURCE_COLORS[s]], widths=[BAR_WIDTH], names=[s.name.lower()]))
+            self._style(
+                path, lambda s=s: rr.SeriesLines(colors=[SOURCE_COLORS[s]], widths=[BAR_WIDTH], names=[s.name.lower()])
+            )
             self._log_or_clear(path, Y_SOURCE if source == int(s) else None, on)
         labeled = bool(_scalar(frame.get(EXPERT_LABELED), 0.0))
-        self._style(f"{CONTROL}/expert_labeled", lambda: rr.SeriesLines(colors=[(44, 160, 44)], widths=[BAR_WIDTH / 2], names=["expert label"]))
+        self._style(
+            f"{CONTROL}/expert_labeled",
+            lambda: rr.SeriesLines(colors=[(44, 160, 44)], widths=[BAR_WIDTH / 2], names=["expert label"]),
+        )
         self._log_or_clear(f"{CONTROL}/expert_labeled", Y_LABELED if labeled else None, on)
         seg = _scalar(frame.get(SEGMENT), 0.0)
         for s in (Segment.RECOVERY, Segment.CORRECTION):
             path = f"{CONTROL}/segment/{s.name.lower()}"
-            self._style(path, lambda: rr.SeriesLines(colors=[SEGMENT_COLORS[s]], widths=[BAR_WIDTH], names=[s.name.lower()]))
+            self._style(
+                path, lambda s=s: rr.SeriesLines(colors=[SEGMENT_COLORS[s]], widths=[BAR_WIDTH], names=[s.name.lower()])
+            )
             self._log_or_clear(path, Y_SEGMENT if int(seg) == int(s) else None, on)
+        return source, intervention, labeled
 
-        # Gate and its thresholds.
-        self._style(f"{GATE}/score", lambda: rr.SeriesLines(colors=[(23, 190, 207)], widths=[2.0], names=["gate score"]))
+    def _log_gate(self, frame: Mapping[str, Any], on: set[str]) -> None:
+        """The gate signal and one constant line per threshold."""
+        self._style(
+            f"{GATE}/score", lambda: rr.SeriesLines(colors=[(23, 190, 207)], widths=[2.0], names=["gate score"])
+        )
         self._log_or_clear(f"{GATE}/score", _scalar(frame.get(GATE_SCORE)), on)
         for name, value in self._thresholds.items():
             path = f"{GATE}/threshold/{name}"
-            self._style(path, lambda: rr.SeriesLines(colors=[(127, 127, 127)], widths=[1.0], names=[name]))
+            self._style(path, lambda n=name: rr.SeriesLines(colors=[(127, 127, 127)], widths=[1.0], names=[n]))
             self._push(path, value)
 
-        # Events and counters.
+    def _count(self, source: int | None, intervention: bool, labeled: bool) -> None:
+        """Update the episode counters; log a handover event when the control source changes."""
         if source is not None:
             name = _source_name(source)
             self._source_frames[name] = self._source_frames.get(name, 0) + 1
@@ -435,13 +460,6 @@ class EpisodeLogger:
         self._counts["frames"] += 1
         self._counts["intervention_frames"] += int(intervention)
         self._counts["expert_labels"] += int(labeled)
-
-        self._on = on
-        self.frame_index += 1
-        self.index += 1
-        self._unflushed += 1
-        if self.flush_every and self._unflushed >= self.flush_every:
-            self.flush()
 
     def end_episode(self, success: bool | None) -> None:
         """Close the episode: success marker on its last frame, final metadata text with counts.
@@ -457,13 +475,19 @@ class EpisodeLogger:
             self.rec.log(
                 path,
                 rr.Scalars(Y_SUCCESS),
-                rr.SeriesPoints(colors=[color], markers=["diamond" if success else "cross"], marker_sizes=[8.0],
-                                names=["success" if success else "failure"]),
+                rr.SeriesPoints(
+                    colors=[color],
+                    markers=["diamond" if success else "cross"],
+                    marker_sizes=[8.0],
+                    names=["success" if success else "failure"],
+                ),
             )
         self._log_text(success, final=True)
         outcome = "unknown" if success is None else ("SUCCESS" if success else "FAILURE")
-        self._event(f"episode {self._meta.get('episode_index', '?')} ended: {outcome} after {self._counts['frames']} frames",
-                    "INFO" if success or success is None else "ERROR")
+        self._event(
+            f"episode {self._meta.get('episode_index', '?')} ended: {outcome} after {self._counts['frames']} frames",
+            "INFO" if success or success is None else "ERROR",
+        )
         # Clear the bars so the next episode (live / round replay) does not connect to this one.
         self._set_time(last_frame + 1, last_index + 1)
         for path in self._on:
@@ -477,7 +501,7 @@ class EpisodeLogger:
 
 
 class LiveView:
-    """Live rerun view for the collection / DAgger loop; same entities and layout as the offline replay.
+    """Live rerun view for the collection / DAgger loop; same entities and layout as the dataset replay.
 
     Args:
         app_id: rerun application id (the viewer groups recordings by it).
@@ -491,10 +515,15 @@ class LiveView:
     frame counter across episodes.
     """
 
-    def __init__(self, app_id: str, save_path: Path | str | None = None, spawn: bool = True, *,
-                 motor_names: Sequence[str] = MOTOR_NAMES, fps: float | None = 50.0):
-        from lerobot_dagger.errors import ConfigError
-
+    def __init__(
+        self,
+        app_id: str,
+        save_path: Path | str | None = None,
+        spawn: bool = True,
+        *,
+        motor_names: Sequence[str] = MOTOR_NAMES,
+        fps: float | None = 50.0,
+    ):
         self.save_path = Path(save_path) if save_path is not None else None
         self.rec = rr.RecordingStream(app_id)
         sinks: list[Any] = []
@@ -502,15 +531,19 @@ class LiveView:
             self.rec.spawn(connect=False)
             sinks.append(rr.GrpcSink())
         elif spawn:
-            logger.warning("No display for the rerun viewer; %s", f"saving to {self.save_path}" if self.save_path else "no save path")
+            logger.warning(
+                "No display for the rerun viewer; %s",
+                f"saving to {self.save_path}" if self.save_path else "no save path",
+            )
         if self.save_path is not None:
             self.save_path.parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(str(self.save_path)))
         if not sinks:
-            raise ConfigError("LiveView has nowhere to log: no display for spawn=True and no save_path; pass save_path=...rrd")
+            raise ConfigError(
+                "LiveView has nowhere to log: no display for spawn=True and no save_path; pass save_path=...rrd"
+            )
         self.rec.set_sinks(*sinks)
-        # Flush scalars every 10 frames (0.2 s at 50 fps): live enough for an operator, and ~2-4 ms per frame
-        # on a loaded 2-core machine (per-frame `log` calls cost ~12 ms there, too slow for 50 Hz).
+        # Flush every 10 frames (0.2 s at 50 fps): live enough for an operator, cheap enough for 50 Hz.
         self.logger = EpisodeLogger(self.rec, motor_names, fps, flush_every=10)
         self._blueprint_sent = False
         self._env_state = False
@@ -522,9 +555,10 @@ class LiveView:
     def log_frame(self, frame: Mapping[str, Any], step: int) -> None:
         """Log a recorder frame at episode step `step` (0-based); see `EpisodeLogger.log_frame`."""
         if not self._blueprint_sent:
-            cams = [k[len(OBS_IMAGES_PREFIX):] for k in frame if k.startswith(OBS_IMAGES_PREFIX)]
-            bp = build_blueprint(cams, self.logger.motor_names, env_state=OBS_ENV_STATE in frame,
-                                 timeline=TIMELINE_INDEX, live=True)
+            cams = [k[len(IMAGES_PREFIX) :] for k in frame if k.startswith(IMAGES_PREFIX)]
+            bp = build_blueprint(
+                cams, self.logger.motor_names, env_state=OBS_ENV_STATE in frame, timeline=TIMELINE_INDEX, live=True
+            )
             self.rec.send_blueprint(bp, make_active=True, make_default=True)
             self._blueprint_sent = True
         self.logger.log_frame(frame, frame_index=step)
@@ -544,260 +578,3 @@ class LiveView:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Offline replay of a dataset
-
-
-def _read_stats_round(root: Path) -> dict[int, int]:
-    """episode_index → dagger_round from LeRobot's per-episode stats (`stats/dagger_round/min`)."""
-    import pandas as pd
-
-    files = sorted((root / "meta" / "episodes").rglob("*.parquet"))
-    col = f"stats/{DAGGER_ROUND}/min"
-    out: dict[int, int] = {}
-    for f in files:
-        df = pd.read_parquet(f)
-        if col not in df.columns:
-            continue
-        for ep, v in zip(df["episode_index"], df[col], strict=True):
-            out[int(ep)] = int(np.asarray(v).reshape(-1)[0])
-    return out
-
-
-def episode_table(root: Path, meta: Any) -> dict[int, dict[str, Any]]:
-    """Per-episode metadata: episode_index → {episode_index, round, strategy, params, success, length, task, ...}.
-
-    Uses the sidecar table (`lerobot_dagger.rounds.read_episode_table`) where it exists; otherwise (module or
-    file missing) LeRobot's own episode metadata plus the per-frame `dagger_round` (via episode stats).
-    """
-    out: dict[int, dict[str, Any]] = {}
-    for row in meta.episodes:
-        ep = int(row["episode_index"])
-        tasks = row.get("tasks")
-        out[ep] = {"episode_index": ep, "length": int(row["length"]),
-                   "task": ", ".join(tasks) if isinstance(tasks, (list, tuple)) else tasks}
-    for ep, rnd in _read_stats_round(root).items():
-        out.setdefault(ep, {"episode_index": ep})["round"] = rnd
-    try:
-        from lerobot_dagger.rounds import read_episode_table  # the sidecar's reader (another module); optional
-    except ImportError:
-        return out
-    import json
-    import warnings
-
-    import pandas as pd
-
-    try:
-        # Without a sidecar, read_episode_table warns and derives rounds / counts from the frames; that is the
-        # degraded mode we want anyway, so the warning is only worth a log line here.
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            table = read_episode_table(root)
-        for w in caught:
-            logger.info("%s", w.message)
-    except (FileNotFoundError, OSError, ValueError, KeyError) as exc:
-        logger.info("no per-episode table for %s (%s); using LeRobot's episode metadata", root, exc)
-        return out
-    if table is None or len(table) == 0 or "episode_index" not in getattr(table, "columns", ()):
-        return out
-    renames = {"dagger_round": "round", "strategy_params": "params"}
-    for rec in table.to_dict("records"):
-        ep = int(rec.pop("episode_index"))
-        row: dict[str, Any] = {}
-        for k, v in rec.items():
-            k = renames.get(k, k)
-            if isinstance(v, (list, tuple, dict, np.ndarray)):
-                row[k] = v
-                continue
-            if pd.isna(v):  # None, NaN, pd.NA (nullable seed / success)
-                continue
-            if isinstance(v, np.generic):
-                v = v.item()
-            if k in ("params", "extra") and isinstance(v, str):
-                try:
-                    v = json.loads(v)
-                except json.JSONDecodeError:
-                    pass
-                if k == "extra" and (not v or not isinstance(v, Mapping)):
-                    continue
-            row[k] = v
-        out.setdefault(ep, {"episode_index": ep}).update(row)
-    return out
-
-
-def _ranges(values: Iterable[int]) -> str:
-    """'0–3, 5, 7–9' for a set of ints (for error messages)."""
-    vals = sorted(set(values))
-    if not vals:
-        return "none"
-    parts, start, prev = [], vals[0], vals[0]
-    for v in vals[1:] + [None]:
-        if v is not None and v == prev + 1:
-            prev = v
-            continue
-        parts.append(f"{start}" if start == prev else f"{start}–{prev}")
-        if v is not None:
-            start = prev = v
-    return ", ".join(parts)
-
-
-def resolve_dataset(dataset: str | Path, repo_id: str | None = None) -> tuple[Path, str]:
-    """(root, repo_id) of a local dataset given as a path or as a repo id under `$HF_LEROBOT_HOME`."""
-    path = Path(dataset).expanduser()
-    if not (path / "meta" / "info.json").is_file():
-        from lerobot.utils.constants import HF_LEROBOT_HOME
-
-        candidate = Path(HF_LEROBOT_HOME) / str(dataset)
-        if (candidate / "meta" / "info.json").is_file():
-            path = candidate
-        else:
-            raise DatasetNotFoundError(
-                f"no LeRobot dataset at {str(dataset)!r} (no meta/info.json there nor under {HF_LEROBOT_HOME})"
-            )
-    return path, repo_id or (str(dataset) if not Path(dataset).exists() else f"local/{path.name}")
-
-
-def visualize(
-    dataset: str | Path,
-    *,
-    episode: int | None = None,
-    round: int | None = None,  # noqa: A002 (the CLI's word)
-    save: Path | str | None = None,
-    repo_id: str | None = None,
-    spawn: bool | None = None,
-) -> Path | None:
-    """Replay one episode (or every episode of a DAgger round) of a dataset in rerun.
-
-    Args:
-        dataset: dataset root (a directory with `meta/info.json`) or a repo id under `$HF_LEROBOT_HOME`.
-        episode: episode index (default 0 when `round` is None too).
-        round: replay all episodes of this round back to back on the `index` timeline instead.
-        save: write the recording to this `.rrd` instead of opening the viewer.
-        repo_id: repo id to pass to LeRobot (default: derived from `dataset`).
-        spawn: open the viewer (default: when `save` is None and there is a display). Without a display and
-            without `save`, the recording goes to `./<dataset>_episode_<N>.rrd` / `_round_<R>.rrd`.
-
-    Returns:
-        The `.rrd` path written, or None when only the viewer was fed.
-
-    Raises:
-        DatasetNotFoundError: no dataset at `dataset`.
-        MissingFeaturesError: the dataset has none of the DAgger features (plain LeRobot dataset).
-        EpisodeNotFoundError: `episode` / `round` not in the dataset (the message lists what exists).
-    """
-    from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
-
-    if episode is not None and round is not None:
-        from lerobot_dagger.errors import ConfigError
-
-        raise ConfigError("pass either episode or round, not both")
-    root, repo_id = resolve_dataset(dataset, repo_id)
-    meta = LeRobotDatasetMetadata(repo_id, root=root)
-    present = [k for k in DAGGER_KEYS if k in meta.features]
-    if not present:
-        raise MissingFeaturesError(
-            f"dataset {str(root)!r} has no DAgger features (expected {', '.join(DAGGER_KEYS)}; "
-            f"it has {', '.join(sorted(meta.features))}); view plain datasets with lerobot-dataset-viz"
-        )
-    table = episode_table(root, meta)
-    all_eps = sorted(table)
-    if round is not None:
-        rounds = {int(v["round"]) for v in table.values() if v.get("round") is not None}
-        episodes = [ep for ep in all_eps if table[ep].get("round") is not None and int(table[ep]["round"]) == round]
-        if not episodes:
-            raise EpisodeNotFoundError(f"round {round} not in dataset {str(root)!r} (rounds {_ranges(rounds)})")
-        label, timeline = f"round_{round}", TIMELINE_INDEX
-    else:
-        episode = 0 if episode is None else int(episode)
-        if episode not in table:
-            raise EpisodeNotFoundError(
-                f"episode {episode} not in dataset {str(root)!r} (episodes {_ranges(all_eps)})"
-            )
-        episodes, label, timeline = [episode], f"episode_{episode}", TIMELINE_FRAME
-
-    if spawn is None:
-        spawn = save is None and has_display()
-    if save is None and not spawn:
-        save = Path.cwd() / f"{root.name}_{label}.rrd"
-    cameras = [k[len(OBS_IMAGES_PREFIX):] for k in meta.camera_keys]
-    motor_names = (meta.features.get(EXECUTED_ACTION) or meta.features.get("action") or {}).get("names") or MOTOR_NAMES
-    if isinstance(motor_names, Mapping):  # e.g. aloha hub sets: {"motors": [...]}
-        motor_names = next(iter(motor_names.values()))
-    blueprint = build_blueprint(cameras, motor_names, env_state=OBS_ENV_STATE in meta.features, timeline=timeline)
-
-    rec = rr.RecordingStream(f"lerobot_dagger/{repo_id}", recording_id=f"{repo_id}/{label}")
-    if save is not None:
-        save = Path(save)
-        save.parent.mkdir(parents=True, exist_ok=True)
-        rec.save(str(save), default_blueprint=blueprint)
-    else:
-        rec.spawn(default_blueprint=blueprint)
-    log = EpisodeLogger(rec, motor_names, fps=meta.fps)
-    has_success_col = "next.success" in meta.features
-
-    # pyav: torchcodec needs FFmpeg libraries that are often missing (it then falls back noisily anyway).
-    ds = LeRobotDataset(repo_id, root=root, episodes=episodes, video_backend="pyav")
-    keys = [k for k in ds.features if k.startswith(OBS_IMAGES_PREFIX) or k in (OBS_STATE, OBS_ENV_STATE, "action", *DAGGER_KEYS)]
-    current, success = None, None
-    for i in range(len(ds)):
-        item = ds[i]
-        ep = int(item["episode_index"])
-        if ep != current:
-            if current is not None:
-                log.end_episode(_success(table[current], success, has_success_col))
-            current, success = ep, None
-            log.start_episode(table.get(ep, {"episode_index": ep}), index=int(item["index"]))
-        frame = {}
-        for k in keys:
-            v = item[k]
-            v = v.numpy() if hasattr(v, "numpy") else np.asarray(v)
-            if k.startswith(OBS_IMAGES_PREFIX):
-                v = (np.clip(np.moveaxis(v, 0, -1), 0, 1) * 255).round().astype(np.uint8) if v.dtype != np.uint8 else v
-            frame[k] = v
-        if has_success_col:
-            success = bool(success) or bool(_scalar(item["next.success"], 0.0))
-        log.log_frame(frame, frame_index=int(item["frame_index"]), index=int(item["index"]))
-    if current is not None:
-        log.end_episode(_success(table[current], success, has_success_col))
-    rec.flush()
-    if save is not None:
-        rec.disconnect()
-        return save
-    return None
-
-
-def _success(row: Mapping[str, Any], from_frames: bool | None, has_col: bool) -> bool | None:
-    if row.get("success") is not None:
-        return bool(row["success"])
-    return from_frames if has_col else None
-
-
-def main() -> int:
-    """`lerobot-dagger viz DATASET [--episode N | --round R] [--save out.rrd]`."""
-    import argparse
-
-    from lerobot_dagger.errors import DaggerError
-
-    parser = argparse.ArgumentParser(
-        prog=sys.argv[0],
-        description="Show a DAgger dataset's episode in rerun: cameras, joints with executed / policy / expert "
-        "actions, control source and interventions, gate signal with thresholds, success and metadata.",
-    )
-    parser.add_argument("dataset", help="dataset root directory (or repo id under $HF_LEROBOT_HOME)")
-    group = parser.add_mutually_exclusive_group()
-    group.add_argument("--episode", type=int, default=None, help="episode index (default 0)")
-    group.add_argument("--round", type=int, default=None, help="show every episode of this DAgger round")
-    parser.add_argument("--save", type=Path, default=None, help="write an .rrd instead of opening the viewer")
-    parser.add_argument("--repo-id", default=None, help="repo id to hand LeRobot (default: derived from DATASET)")
-    args = parser.parse_args()
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    try:
-        out = visualize(args.dataset, episode=args.episode, round=args.round, save=args.save, repo_id=args.repo_id)
-    except DaggerError as exc:
-        print(f"lerobot-dagger viz: error: {exc}", file=sys.stderr)
-        return 2
-    if out is not None:
-        print(f"wrote {out} (open it with: rerun {out})")
-    return 0

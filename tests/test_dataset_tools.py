@@ -1,8 +1,8 @@
-"""Rounds table, `lerobot-dagger info`, aggregation with plain demos, rollout import, stock lerobot-train on the result."""
+"""Dataset surgery: aggregation with plain demos, rollout import, deletion, round datasets, stock lerobot-train on
+the result."""
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -10,96 +10,40 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fixtures import PLAIN_FEATURES as PLAIN
+from fixtures import STATE_FEATURES as FEATS
+from fixtures import env_episodes, plain_dataset, resumed_dataset
 
 from lerobot_dagger import schema
+from lerobot_dagger.dataset_tools import aggregate, delete_episodes, import_rollout_dataset, training_dataset
 from lerobot_dagger.errors import DatasetMismatchError
-from lerobot_dagger.recorder import DaggerRecorder, EpisodeMeta
-from lerobot_dagger.rounds import (
-    aggregate,
-    checkpoint_hash,
-    episodes_for_rounds,
-    episodes_up_to_round,
-    import_rollout_dataset,
-    read_episode_table,
-    round_table,
-    training_dataset,
-)
+from lerobot_dagger.provenance import EpisodeMeta, episodes_up_to_round, read_episode_table, round_table
+from lerobot_dagger.recorder import DaggerRecorder
 
-HERE = Path(__file__).parent
-sys.path.insert(0, str(HERE))
-import _recorder_kill_helper as helper  # noqa: E402
-
-FEATS = helper.features()
-PLAIN = {**schema.observation_features(7),
-         "action": {"dtype": "float32", "shape": (14,), "names": {"motors": schema.MOTOR_NAMES}}}
 BIN = Path(sys.executable).parent
 
 
 @pytest.fixture(scope="module")
 def frames():
-    from lerobot_dagger.envs import make_env
-
-    env = make_env("transfer_cube", obs_type="state")
-    out = [list(helper.frames(env, s)) for s in range(2)]
-    env.close()
-    return out
-
-
-def _plain(root, features, n_eps, rng, intervention=False):
-    """A dataset written by stock LeRobot only (as a plain demo set / a lerobot-rollout DAgger set)."""
-    from lerobot.datasets import LeRobotDataset
-
-    ds = LeRobotDataset.create(repo_id=f"local/{root.name}", fps=50, features=features, root=root,
-                               robot_type="aloha", use_videos=False)
-    for _ in range(n_eps):
-        for t in range(20):
-            f = {k: rng.standard_normal(v["shape"]).astype(np.float32) for k, v in PLAIN.items()}
-            if intervention:
-                f["intervention"] = np.array([5 <= t < 12])
-            ds.add_frame({**f, "task": "cube"})
-        ds.save_episode()
-    ds.finalize()
-    return root
+    return env_episodes(2)
 
 
 @pytest.fixture(scope="module")
 def datasets(tmp_path_factory, frames):
     base = tmp_path_factory.mktemp("rounds")
     rng = np.random.default_rng(0)
-    demo = _plain(base / "demo", PLAIN, 2, rng)
-    roll = _plain(base / "roll", {**PLAIN, "intervention": {"dtype": "bool", "shape": (1,), "names": None}}, 1, rng, True)
-    dag = base / "dagger"
-    with DaggerRecorder.create(dag, repo_id="local/dagger", fps=50, features=FEATS, task="cube") as rec:
-        for s, f in enumerate(frames):
-            for fr in f:
-                rec.add_frame(fr)
-            rec.save_episode(EpisodeMeta(round=1, strategy="hg_dagger", seed=s, success=bool(s)))
-    with DaggerRecorder.open(dag) as rec:  # a resumed source (several meta-episodes files)
-        for fr in frames[0]:
-            rec.add_frame(fr)
-        rec.save_episode(EpisodeMeta(round=2, strategy="hg_dagger", seed=5, success=True))
-    return {"base": base, "demo": demo, "roll": roll, "dagger": dag}
+    demo = plain_dataset(base / "demo", PLAIN, 2, rng)
+    roll = plain_dataset(base / "roll", {**PLAIN, "intervention": {"dtype": "bool", "shape": (1,), "names": None}}, 1,
+                         rng, True)
+    return {"base": base, "demo": demo, "roll": roll, "dagger": resumed_dataset(base / "dagger", frames)}
 
 
-def test_round_table_and_selection(datasets):
-    t = read_episode_table(datasets["dagger"])
-    r = round_table(t)
-    assert r["dagger_round"].tolist() == [1, 2]
-    assert r["episodes"].tolist() == [2, 1] and r["frames"].tolist() == [60, 30]
-    assert r["expert_labels"].tolist() == [20, 10] and r["interventions"].tolist() == [2, 1]
-    assert r["success_rate"].tolist() == [0.5, 1.0]
-    assert episodes_up_to_round(t, 1) == [0, 1] and episodes_for_rounds(t, [2]) == [2]
+def test_training_dataset_selects_rounds(datasets):
     ds = training_dataset(datasets["dagger"], rounds=[2])
     assert ds.num_episodes == 1 and len(ds) == 30
-
-
-def test_info_cli(datasets):
-    out = subprocess.run([str(BIN / "lerobot-dagger"), "info", str(datasets["dagger"])],
-                         capture_output=True, text=True, check=True).stdout
-    assert "3 episodes, 90 frames @ 50 fps" in out and "hg_dagger" in out
-    doc = json.loads(subprocess.run([str(BIN / "lerobot-dagger"), "info", str(datasets["dagger"]), "--json"],
-                                    capture_output=True, text=True, check=True).stdout)
-    assert [(r["dagger_round"], r["episodes"], r["interventions"]) for r in doc["rounds"]] == [(1, 2, 2), (2, 1, 1)]
+    assert training_dataset(datasets["dagger"], up_to=1).num_episodes == 2
+    with pytest.raises(ValueError, match="exactly one"):
+        training_dataset(datasets["dagger"], rounds=[1], up_to=1)
 
 
 def test_aggregate_demo_with_rounds_backfills(datasets):
@@ -145,7 +89,9 @@ def test_aggregate_refuses_mismatched_features(datasets, tmp_path):
     from lerobot.datasets import LeRobotDataset
 
     feats = {"observation.state": {"dtype": "float32", "shape": (7,), "names": None}, "action": PLAIN["action"]}
-    ds = LeRobotDataset.create(repo_id="local/bad", fps=50, features=feats, root=bad, robot_type="aloha", use_videos=False)
+    ds = LeRobotDataset.create(
+        repo_id="local/bad", fps=50, features=feats, root=bad, robot_type="aloha", use_videos=False
+    )
     for _ in range(3):
         ds.add_frame({"observation.state": np.zeros(7, np.float32), "action": np.zeros(14, np.float32), "task": "x"})
     ds.save_episode()
@@ -155,25 +101,33 @@ def test_aggregate_refuses_mismatched_features(datasets, tmp_path):
     assert not (tmp_path / "never").exists()
 
 
-def test_checkpoint_hash(tmp_path):
-    (tmp_path / "pretrained_model").mkdir()
-    (tmp_path / "pretrained_model/model.safetensors").write_bytes(b"abc")
-    h = checkpoint_hash(tmp_path)
-    assert h == "sha256:ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
-    assert checkpoint_hash(tmp_path / "pretrained_model/model.safetensors") == h
-
-
 def test_stock_lerobot_train_runs_on_the_merged_dataset(datasets, tmp_path):
     out = datasets["base"] / "merged"
     if not out.exists():
         aggregate([datasets["demo"], datasets["dagger"]], out, repo_id="local/merged")
-    cmd = [str(BIN / "lerobot-train"), "--dataset.repo_id=local/merged", f"--dataset.root={out}",
-           "--policy.type=act", "--policy.dim_model=32", "--policy.n_encoder_layers=1",
-           "--policy.n_decoder_layers=1", "--policy.chunk_size=5", "--policy.n_action_steps=5",
-           "--policy.pretrained_backbone_weights=null", "--policy.push_to_hub=false", "--policy.device=cpu",
-           "--steps=3", "--batch_size=2", "--num_workers=0", "--dataset.video_backend=pyav", "--env_eval_freq=0",
-           "--save_checkpoint=false", f"--output_dir={tmp_path / 'train'}", "--wandb.enable=false",
-           f"--dataset.episodes={episodes_up_to_round(out, 1)}"]
+    cmd = [
+        str(BIN / "lerobot-train"),
+        "--dataset.repo_id=local/merged",
+        f"--dataset.root={out}",
+        "--policy.type=act",
+        "--policy.dim_model=32",
+        "--policy.n_encoder_layers=1",
+        "--policy.n_decoder_layers=1",
+        "--policy.chunk_size=5",
+        "--policy.n_action_steps=5",
+        "--policy.pretrained_backbone_weights=null",
+        "--policy.push_to_hub=false",
+        "--policy.device=cpu",
+        "--steps=3",
+        "--batch_size=2",
+        "--num_workers=0",
+        "--dataset.video_backend=pyav",
+        "--env_eval_freq=0",
+        "--save_checkpoint=false",
+        f"--output_dir={tmp_path / 'train'}",
+        "--wandb.enable=false",
+        f"--dataset.episodes={episodes_up_to_round(out, 1)}",
+    ]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
@@ -184,8 +138,6 @@ def test_delete_episodes_carries_the_episode_table(datasets, frames, tmp_path):
     import warnings
 
     from lerobot.datasets import LeRobotDataset
-
-    from lerobot_dagger.rounds import delete_episodes
 
     src = datasets["dagger"]  # episodes 0, 1 (round 1, seeds 0, 1), 2 (round 2, seed 5); a resumed dataset
     before = {p: p.stat().st_mtime_ns for p in src.rglob("*")}

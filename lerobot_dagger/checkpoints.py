@@ -1,0 +1,51 @@
+"""Policy checkpoints on disk: find the `pretrained_model` folder a path means, and hash its weights."""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+from pathlib import Path
+
+from lerobot_dagger.errors import CheckpointNotFoundError
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """The `pretrained_model` folder meant by `path`: that folder itself, a checkpoint step folder
+    (`.../checkpoints/005000`, holding `pretrained_model/`) or a training run folder (→ `checkpoints/last`).
+
+    Raises `CheckpointNotFoundError` naming the path when none of them holds `config.json` + `model.safetensors`.
+    """
+    p = Path(path)
+    for cand in (p, p / "pretrained_model", p / "checkpoints" / "last" / "pretrained_model"):
+        if (cand / "config.json").is_file() and (cand / "model.safetensors").is_file():
+            return cand.resolve()
+    raise CheckpointNotFoundError(
+        f"No policy checkpoint at {p}: expected config.json + model.safetensors in it, in its pretrained_model/, "
+        f"or in checkpoints/last/pretrained_model/"
+    )
+
+
+@functools.lru_cache(maxsize=256)
+def _file_hash(path: str, size: int, mtime_ns: int) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return "sha256:" + h.hexdigest()
+
+
+def checkpoint_hash(path: str | Path) -> str:
+    """Content hash "sha256:<hex>" of a policy checkpoint's weights (`model.safetensors`).
+
+    `path` may be the `model.safetensors` file, a folder holding it, a checkpoint step folder (holding
+    `pretrained_model/`) or a training run folder. Cached per (file, size, mtime), so calling it once per episode
+    costs one `stat`. Raises `CheckpointNotFoundError` naming the path when there are no weights.
+    """
+    p = Path(path)
+    candidates = (p, p / "model.safetensors", p / "pretrained_model" / "model.safetensors",
+                  p / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
+    weights = next((c for c in candidates if c.is_file()), None)
+    if weights is None:
+        raise CheckpointNotFoundError(f"no model.safetensors at or under {p}")
+    st = weights.stat()
+    return _file_hash(str(weights.resolve()), st.st_size, st.st_mtime_ns)

@@ -1,0 +1,120 @@
+"""Collection into a dataset: episodes of one round, rolled out under a strategy, become dataset rows.
+
+`collect_round` creates or opens the dataset (`recorder.DaggerRecorder`), skips the seeds of this round that are
+already recorded (so an interrupted round resumes), rolls out the rest (`rollout.iter_episodes`) and saves each as
+an episode with its provenance (`provenance.EpisodeMeta`). Seeds: collection episode i of round r with base seed
+`s` resets with `collection_seed(s, r, i) = s·100000 + r·1000 + i`.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from tqdm import tqdm
+
+from lerobot_dagger.checkpoints import checkpoint_hash
+from lerobot_dagger.config import CollectionSettings, SceneSettings
+from lerobot_dagger.errors import ConfigError
+from lerobot_dagger.provenance import INFO, EpisodeMeta, read_episode_table
+from lerobot_dagger.recorder import DaggerRecorder
+from lerobot_dagger.rollout import RolloutSpec, iter_episodes
+from lerobot_dagger.strategies import StrategyConfig, make_strategy
+
+logger = logging.getLogger(__name__)
+
+MAX_EPISODES_PER_ROUND = 1000
+#: Control frequency of the ALOHA scenes (Hz), the datasets' fps.
+FPS = 50
+ROBOT_TYPE = "aloha"
+
+
+def collection_seed(base: int, round_index: int, episode: int) -> int:
+    """Reset seed of collection episode `episode` of round `round_index` (disjoint across rounds and bases)."""
+    if not 0 <= episode < MAX_EPISODES_PER_ROUND:
+        raise ConfigError(f"episode index {episode} outside [0, {MAX_EPISODES_PER_ROUND})")
+    return base * 100_000 + round_index * 1000 + episode
+
+
+def round_counts(table, round_index: int) -> dict:
+    """A round's totals from the episode table: episodes, frames, labels, expert steps, interventions, ..."""
+    rows = table[table["dagger_round"] == round_index]
+    return {
+        "episodes": len(rows), "frames": int(rows["length"].sum()),
+        "expert_labels": int(rows["n_expert_labels"].sum()), "expert_time_steps": int(rows["expert_steps"].sum()),
+        "interventions": int(rows["n_interventions"].sum()), "context_switches": int(rows["n_context_switches"].sum()),
+        "collect_successes": int(rows["success"].fillna(False).astype(bool).sum()),
+    }
+
+
+def _open_recorder(dataset_root: Path, scene: SceneSettings, collection: CollectionSettings, repo_id: str):
+    """(recorder, seeds of each round already recorded) for a new or an existing dataset."""
+    features = scene.features(collection.use_videos)
+    if (dataset_root / INFO).exists():
+        table = read_episode_table(dataset_root)
+        recorder = DaggerRecorder.open(dataset_root, features=features, fps=FPS, robot_type=ROBOT_TYPE,
+                                       task=scene.instruction)
+        return recorder, table
+    recorder = DaggerRecorder.create(dataset_root, repo_id=repo_id, fps=FPS, features=features, robot_type=ROBOT_TYPE,
+                                     task=scene.instruction, use_videos=collection.use_videos)
+    return recorder, None
+
+
+def collect_round(
+    dataset_root: Path,
+    *,
+    scene: SceneSettings,
+    collection: CollectionSettings,
+    strategy: StrategyConfig,
+    round_index: int,
+    seeds: list[int],
+    checkpoint: str | None,
+    repo_id: str = "local/dagger",
+    live=None,
+) -> dict:
+    """Roll out `seeds` under `strategy` and append them to the dataset as round `round_index`.
+
+    Creates the dataset if needed; an existing one must have the same features / fps / robot type
+    (`DatasetMismatchError` before anything is written). Seeds whose episode of this round is already recorded are
+    skipped. Returns the round's counts (`round_counts`). `live` (a `rerun_logging.LiveView`) shows the frames as
+    they are recorded (streamed step by step with one env process, per finished episode with more).
+    """
+    dataset_root = Path(dataset_root)
+    scene.validate()
+    collection.validate()
+    strategy.validate()
+    recorder, table = _open_recorder(dataset_root, scene, collection, repo_id)
+    done = set() if table is None else set(table.loc[table["dagger_round"] == round_index, "seed"].dropna().astype(int))
+    todo = [s for s in seeds if s not in done]
+    spec = RolloutSpec(scene=scene.copy(), strategy=strategy, round_index=round_index, expert=collection.expert,
+                       checkpoint=checkpoint, features=recorder.features,
+                       post_success_steps=collection.post_success_steps)
+    ckpt_hash = checkpoint_hash(checkpoint) if checkpoint else None
+    params = make_strategy(strategy, round_index).episode_params()
+    live_meta = {"round": round_index, "strategy": strategy.type, "params": params, "task": scene.instruction}
+    stream = live is not None and collection.num_envs == 1
+
+    def on_frame(frame, step):
+        if step == 0:
+            live.start_episode(live_meta)
+        live.log_frame(frame, step)
+
+    episodes = iter_episodes(spec, todo, collection.num_envs, on_frame=on_frame if stream else None)
+    with recorder:
+        for result in tqdm(episodes, total=len(todo), desc=f"round {round_index} collect ({strategy.type})", unit="ep"):
+            if live is not None and not stream:
+                for step, frame in enumerate(result.frames):
+                    on_frame(frame, step)
+            if live is not None:
+                live.end_episode(result.success)
+            if not result.frames:  # diverged on its first step: nothing to keep
+                logger.warning("seed %d: no frames recorded (simulation unstable at step 0)", result.seed)
+                continue
+            for frame in result.frames:
+                recorder.add_frame(frame)
+            recorder.save_episode(EpisodeMeta(
+                round=round_index, strategy=strategy.type, strategy_params=params, checkpoint_path=checkpoint,
+                checkpoint_hash=ckpt_hash, seed=result.seed, success=result.success,
+                extra={"unstable": True} if result.unstable else {},
+            ))
+    return round_counts(read_episode_table(dataset_root), round_index)

@@ -1,0 +1,306 @@
+"""The `lerobot-dagger` commands: each a config, a call into the library, and a printed result.
+
+    lerobot-dagger run --config_path=configs/demo.yaml                                    (loop.run)
+    lerobot-dagger record-demos --scene.task=transfer_cube --episodes=20 --root=data/cube
+    lerobot-dagger collect --root=data/cube --checkpoint=outputs/train/round_00 --strategy.type=hg_dagger
+    lerobot-dagger train --dataset_root=data/cube --policy.type=act --output_dir=outputs/r1 --train.steps=3000
+    lerobot-dagger eval --checkpoint=outputs/r1 --scene.task=transfer_cube --eval.episodes=50
+    lerobot-dagger info data/cube [--json] [--episodes]
+
+The config-driven commands are draccus configs parsed by `lerobot.configs.parser.wrap()` (`--config_path=...yaml`
+and `--policy.type=act --policy.dim_model=128` work as in `lerobot-train`); they compose the stage settings of
+`config`. Checkpoint arguments take a `pretrained_model` folder, a checkpoint step folder or a training run folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import logging
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+from lerobot.configs.policies import PreTrainedConfig
+
+from lerobot_dagger.collection import collect_round, collection_seed
+from lerobot_dagger.config import CollectionSettings, EvalSettings, SceneSettings, TrainSettings
+from lerobot_dagger.errors import ConfigError
+from lerobot_dagger.evaluate import evaluate
+from lerobot_dagger.loop import RunConfig, read_progress, run
+from lerobot_dagger.provenance import INFO, read_episode_table, read_info, round_table
+from lerobot_dagger.rerun_logging import LiveView
+from lerobot_dagger.strategies import BCConfig, HGDAggerConfig, StrategyConfig
+from lerobot_dagger.training import train_policy
+
+
+def _draccus_command(fn, config_cls) -> int:
+    """Parse `sys.argv` into `config_cls` with LeRobot's `parser.wrap()` and call `fn(cfg)`."""
+    from lerobot.configs import parser
+
+    def entry(cfg):
+        return fn(cfg)
+
+    # parser.wrap reads the config class off the first parameter's annotation, which must be the class itself
+    # (annotations are strings under `from __future__ import annotations`).
+    entry.__annotations__["cfg"] = config_cls
+    parser.wrap()(entry)()
+    return 0
+
+
+def _print_json(doc: dict) -> None:
+    print(json.dumps(doc, indent=2, default=str))
+
+
+# --------------------------------------------------------------------------------------------------------- run
+def run_main() -> int:
+    """`lerobot-dagger run`: the loop (`loop.run`); prints where its outputs are and the success per round."""
+
+    def main(cfg: RunConfig) -> None:
+        out = run(cfg)
+        progress = read_progress(out)
+        last = progress["checkpoints"][str(max(progress["completed_rounds"]))]
+        print(f"dataset:     {out / 'dataset'}")
+        print(f"metrics:     {out / 'metrics.jsonl'}")
+        print(f"plot:        {out / 'success_vs_labels.png'}")
+        print(f"checkpoints: {out / 'train'} (last: {last})")
+        for line in (out / "metrics.jsonl").read_text().splitlines():
+            m = json.loads(line)
+            print(
+                f"  round {m['round']}: success {m['success_rate']:.2f} [{m['success_ci_low']:.2f}, "
+                f"{m['success_ci_high']:.2f}] over {m['n_eval_episodes']} eps, {m['cumulative_expert_labels']} labels"
+            )
+
+    return _draccus_command(main, RunConfig)
+
+
+# ------------------------------------------------------------------------------------- record-demos / collect
+@dataclass
+class RecordDemosConfig:
+    """`lerobot-dagger record-demos`: expert demonstrations (round 0) into a new or existing LeRobot dataset."""
+
+    # The dataset folder to create or append to.
+    root: Path | None = None
+    scene: SceneSettings = field(default_factory=SceneSettings)
+    collection: CollectionSettings = field(default_factory=CollectionSettings)
+    # Number of demonstrations.
+    episodes: int = 10
+    # Base seed of the episodes (`collection.collection_seed`).
+    seed: int = 0
+    # Round index of the demonstrations.
+    round: int = 0
+    # How demonstrations are executed, e.g. `--demos.execution_noise_std=0.02` (DART disturbances, clean labels).
+    demos: BCConfig = field(default_factory=BCConfig)
+
+
+@dataclass
+class CollectConfig:
+    """`lerobot-dagger collect`: one round of corrections with a policy and a strategy, appended as a new round."""
+
+    # An existing LeRobot dataset to append to (record demos first).
+    root: Path | None = None
+    scene: SceneSettings = field(default_factory=SceneSettings)
+    collection: CollectionSettings = field(default_factory=CollectionSettings)
+    # The learner: a pretrained_model, checkpoint step or training run folder.
+    checkpoint: str | None = None
+    strategy: StrategyConfig = field(default_factory=HGDAggerConfig)
+    # Number of rollouts.
+    episodes: int = 10
+    # Base seed of the episodes (`collection.collection_seed`).
+    seed: int = 0
+    # Round index of the new episodes; None = one more than the dataset's highest round.
+    round: int | None = None
+
+
+def _check_collection_args(root, episodes: int, seed: int) -> None:
+    if root is None:
+        raise ConfigError("--root is required: the dataset folder")
+    if episodes < 1:
+        raise ConfigError(f"episodes={episodes!r} is invalid; expected an integer >= 1")
+    if seed < 0:
+        raise ConfigError(f"seed={seed!r} is invalid; expected an integer >= 0")
+
+
+def _live_view(root: Path, collection: CollectionSettings):
+    """A `LiveView` context when `collection.viz` is on (saved to `<root>.live.rrd` without a display)."""
+    if not collection.viz:
+        return contextlib.nullcontext()
+    return LiveView(f"lerobot_dagger/{Path(root).name}", save_path=Path(f"{root}.live.rrd"), spawn=True)
+
+
+def record_demos(cfg: RecordDemosConfig) -> dict:
+    """Record `cfg.episodes` expert demonstrations as round `cfg.round`; returns the round's counts."""
+    _check_collection_args(cfg.root, cfg.episodes, cfg.seed)
+    seeds = [collection_seed(cfg.seed, cfg.round, i) for i in range(cfg.episodes)]
+    with _live_view(cfg.root, cfg.collection) as live:
+        return collect_round(
+            Path(cfg.root), scene=cfg.scene, collection=cfg.collection, strategy=cfg.demos, round_index=cfg.round,
+            seeds=seeds, checkpoint=None, repo_id=f"local/{Path(cfg.root).name}", live=live,
+        )
+
+
+def collect(cfg: CollectConfig) -> dict:
+    """Collect one round with `cfg.strategy` and the policy at `cfg.checkpoint`; returns the round's counts."""
+    _check_collection_args(cfg.root, cfg.episodes, cfg.seed)
+    if not (Path(cfg.root) / INFO).exists():
+        raise ConfigError(f"--root must be an existing LeRobot dataset (record demos first), got {cfg.root}")
+    if cfg.strategy.needs_policy and cfg.checkpoint is None:
+        raise ConfigError(f"strategy {cfg.strategy.type!r} needs --checkpoint=<pretrained_model or run folder>")
+    table = read_episode_table(cfg.root)
+    round_index = cfg.round if cfg.round is not None else int(table["dagger_round"].max()) + 1 if len(table) else 0
+    seeds = [collection_seed(cfg.seed, round_index, i) for i in range(cfg.episodes)]
+    with _live_view(cfg.root, cfg.collection) as live:
+        counts = collect_round(
+            Path(cfg.root),
+            scene=cfg.scene,
+            collection=cfg.collection,
+            strategy=cfg.strategy,
+            round_index=round_index,
+            seeds=seeds,
+            checkpoint=cfg.checkpoint,
+            live=live,
+        )
+    return counts | {"round": round_index}
+
+
+def record_demos_main() -> int:
+    """`lerobot-dagger record-demos`."""
+    return _draccus_command(lambda cfg: _print_json(record_demos(cfg)), RecordDemosConfig)
+
+
+def collect_main() -> int:
+    """`lerobot-dagger collect`."""
+    return _draccus_command(lambda cfg: _print_json(collect(cfg)), CollectConfig)
+
+
+# -------------------------------------------------------------------------------------------------------- eval
+@dataclass
+class EvalConfig:
+    """`lerobot-dagger eval`: success rate of a checkpoint with a Wilson 95% interval on held-out seeds."""
+
+    # The policy: a pretrained_model, checkpoint step or training run folder.
+    checkpoint: str | None = None
+    scene: SceneSettings = field(default_factory=SceneSettings)
+    eval: EvalSettings = field(default_factory=lambda: EvalSettings(episodes=50))
+    # Base of the held-out seeds (`evaluate.eval_seeds`).
+    seed: int = 0
+    # Also write the result as JSON here.
+    output: Path | None = None
+
+
+def evaluate_checkpoint(cfg: EvalConfig) -> dict:
+    """Evaluate `cfg.checkpoint`; returns (and optionally writes) the result as a dict."""
+    if cfg.checkpoint is None:
+        raise ConfigError("--checkpoint=<pretrained_model or run folder> is required")
+    cfg.scene.validate()
+    result = evaluate(cfg.checkpoint, cfg.scene, cfg.eval, seed=cfg.seed)
+    out = {"checkpoint": str(cfg.checkpoint), "task": cfg.scene.task, **result.as_dict()}
+    if cfg.output is not None:
+        Path(cfg.output).write_text(json.dumps(out, indent=2))
+    return out
+
+
+def eval_main() -> int:
+    """`lerobot-dagger eval`."""
+    return _draccus_command(lambda cfg: _print_json(evaluate_checkpoint(cfg)), EvalConfig)
+
+
+# ------------------------------------------------------------------------------------------------------- train
+@dataclass
+class TrainConfig:
+    """`lerobot-dagger train`: retrain a stock policy on chosen rounds of a DAgger dataset (LeRobot's trainer).
+
+    Example:
+        lerobot-dagger train --dataset_root=data/cube_dagger --policy.type=act --policy.dim_model=128 \\
+          --policy.n_encoder_layers=2 --policy.chunk_size=20 --policy.n_action_steps=20 --policy.device=cpu \\
+          --rounds='[0,1,2]' --train.view.mode=weighted --train.view.recency_decay=0.8 \\
+          --init_from=outputs/round1 --output_dir=outputs/round2 --train.steps=3000 --train.batch_size=64
+    """
+
+    # Folder of the LeRobotDataset v3 (meta/, data/).
+    dataset_root: Path | None = None
+    # The policy to train (`--policy.type=act|diffusion` + any of its fields).
+    policy: PreTrainedConfig | None = None
+    # New run folder (must not exist).
+    output_dir: Path | None = None
+    repo_id: str = "local/dagger"
+    # Rounds to train on (`--rounds='[0,1]'`); unset = all.
+    rounds: list[int] | None = None
+    # Warm start checkpoint (pretrained_model / checkpoint step / run folder); unset = from scratch.
+    init_from: Path | None = None
+    # Seeds LeRobot's set_seed and the sampler order.
+    seed: int = 0
+    train: TrainSettings = field(default_factory=TrainSettings)
+
+
+def train(cfg: TrainConfig) -> dict:
+    """Train as `cfg` says; returns the `TrainResult` as a dict (without the per-step losses)."""
+    missing = [name for name in ("dataset_root", "policy", "output_dir") if getattr(cfg, name) is None]
+    if missing:
+        raise ConfigError(f"lerobot-dagger train needs {', '.join('--' + m for m in missing)} (e.g. --policy.type=act)")
+    result = train_policy(
+        cfg.dataset_root,
+        policy=cfg.policy,
+        output_dir=cfg.output_dir,
+        settings=cfg.train,
+        repo_id=cfg.repo_id,
+        rounds=cfg.rounds,
+        init_from=cfg.init_from,
+        seed=cfg.seed,
+    )
+    return {k: v for k, v in dataclasses.asdict(result).items() if k != "losses"}
+
+
+def train_main() -> int:
+    """`lerobot-dagger train`."""
+    logging.basicConfig(level=logging.INFO)
+    return _draccus_command(lambda cfg: print(json.dumps(train(cfg), default=str)), TrainConfig)
+
+
+# -------------------------------------------------------------------------------------------------------- info
+def info_main(argv: list[str] | None = None) -> int:
+    """`lerobot-dagger info DATASET [--json] [--episodes]`: per-round table of a dataset."""
+    ap = argparse.ArgumentParser(
+        prog="lerobot-dagger info", description="Per-round summary of a lerobot-dagger dataset"
+    )
+    ap.add_argument("dataset", help="dataset root directory (the folder holding meta/info.json)")
+    ap.add_argument("--json", action="store_true", help="print JSON (rounds, totals, and episodes with --episodes)")
+    ap.add_argument("--episodes", action="store_true", help="also list every episode")
+    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    root = Path(args.dataset)
+    try:
+        table = read_episode_table(root)
+    except FileNotFoundError as e:
+        print(f"lerobot-dagger info: {e}", file=sys.stderr)
+        return 2
+    rounds = round_table(table)
+    info = read_info(root)
+    totals = {
+        "episodes": int(len(table)),
+        "frames": int(table["length"].sum()),
+        "fps": info["fps"],
+        "robot_type": info.get("robot_type"),
+        "rounds": int(rounds.shape[0]),
+    }
+    if args.json:
+        doc = {"dataset": str(root), "totals": totals, "rounds": json.loads(rounds.to_json(orient="records"))}
+        if args.episodes:
+            doc["episodes"] = json.loads(table.to_json(orient="records"))
+        print(json.dumps(doc, indent=2))
+        return 0
+    print(
+        f"{root}: {totals['episodes']} episodes, {totals['frames']} frames @ {totals['fps']} fps, "
+        f"robot {totals['robot_type']}"
+    )
+    if rounds.empty:
+        print("(no episodes)")
+    else:
+        show = rounds.copy()
+        show["success_rate"] = show["success_rate"].map(lambda v: "-" if pd.isna(v) else f"{v:.2f}")
+        print(show.to_string(index=False))
+    if args.episodes:
+        print(table.drop(columns=["extra", "recorded_at"]).to_string(index=False))
+    return 0

@@ -1,0 +1,71 @@
+"""`PolicyRunner`: a LeRobot policy checkpoint with its processors, acting on single env observations."""
+
+from __future__ import annotations
+
+import collections
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_dagger import schema
+from lerobot_dagger.checkpoints import resolve_checkpoint
+from lerobot_dagger.relative_actions import has_relative_steps
+
+
+class PolicyRunner:
+    """A LeRobot policy checkpoint with its processors, acting on single env observations.
+
+    Args:
+        checkpoint: a `pretrained_model/` folder written by LeRobot's trainer, or a checkpoint step / training run
+            folder holding one (`checkpoints.resolve_checkpoint`).
+        device: torch device for inference.
+    """
+
+    def __init__(self, checkpoint: str | Path, device: str = "cpu"):
+        import torch
+        from lerobot.configs.policies import PreTrainedConfig
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        path = resolve_checkpoint(checkpoint)
+        self.path = path
+        self._torch = torch
+        config = PreTrainedConfig.from_pretrained(path)
+        config.device = device
+        config.pretrained_path = path
+        self.policy = get_policy_class(config.type).from_pretrained(path, config=config)
+        self.policy.eval()
+        self.preprocessor, self.postprocessor = make_pre_post_processors(
+            config, pretrained_path=path, preprocessor_overrides={"device_processor": {"device": device}}
+        )
+        self.input_keys = tuple(config.input_features)
+        self.device = device
+        # A checkpoint trained on relative action chunks (lerobot_dagger.relative_actions) must anchor every chunk
+        # at the state it was predicted from; the per-step select_action path would re-anchor queued actions.
+        self.relative_chunks = has_relative_steps(self.preprocessor, self.postprocessor)
+        self._queue: collections.deque = collections.deque()
+
+    def reset(self) -> None:
+        """Drop queued actions (new episode or handover)."""
+        self.policy.reset()
+        self._queue.clear()
+
+    def act(self, obs: dict) -> np.ndarray:
+        """(14,) float32 action for one env observation (gym-aloha keys)."""
+        torch = self._torch
+        batch = {}
+        frame = schema.observation_to_frame(obs, {k: {} for k in self.input_keys})
+        for key, value in frame.items():
+            tensor = torch.from_numpy(value)
+            if value.dtype == np.uint8:  # (H, W, 3) uint8 → (3, H, W) float in [0, 1], as LeRobot's env path
+                tensor = tensor.permute(2, 0, 1).float() / 255.0
+            batch[key] = tensor.unsqueeze(0)
+        with torch.inference_mode():
+            if not self.relative_chunks:
+                action = self.postprocessor(self.policy.select_action(self.preprocessor(batch)))
+                return action.squeeze(0).cpu().numpy().astype(np.float32)
+            if not self._queue:  # as ACT's select_action, but the chunk is postprocessed whole, at its first state
+                chunk = self.policy.predict_action_chunk(self.preprocessor(batch))[
+                    :, : self.policy.config.n_action_steps
+                ]
+                self._queue.extend(self.postprocessor(chunk).squeeze(0).cpu().numpy().astype(np.float32))
+            return self._queue.popleft()

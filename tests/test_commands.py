@@ -1,0 +1,87 @@
+"""The `lerobot-dagger` commands as a user runs them: record-demos → train → collect → eval, info, bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from fixtures import env_episodes, resumed_dataset
+
+from lerobot_dagger import cli
+from lerobot_dagger.errors import ConfigError
+from lerobot_dagger.provenance import read_episode_table, round_table
+
+BIN = Path(sys.executable).parent
+TINY_ACT = ["--policy.type=act", "--policy.dim_model=32", "--policy.n_heads=2", "--policy.dim_feedforward=64",
+            "--policy.n_encoder_layers=1", "--policy.n_vae_encoder_layers=1", "--policy.chunk_size=5",
+            "--policy.n_action_steps=5", "--policy.device=cpu", "--policy.pretrained_backbone_weights=null"]
+
+
+def _json_out(capsys) -> dict:
+    out = capsys.readouterr().out
+    return json.loads(out[out.index("{"):])
+
+
+def test_record_train_collect_eval(tmp_path, capsys):
+    root = tmp_path / "cube"
+    scene = ["--scene.episode_length=15"]
+    assert cli.main(["record-demos", f"--root={root}", "--episodes=2", "--seed=3", *scene]) == 0
+    demos = _json_out(capsys)
+    assert demos["episodes"] == 2 and demos["expert_labels"] == demos["frames"] == 30
+    assert read_episode_table(root)["seed"].tolist() == [300000, 300001]
+
+    assert cli.main(["train", f"--dataset_root={root}", f"--output_dir={tmp_path / 'run'}", *TINY_ACT,
+                     "--train.steps=2", "--train.batch_size=4"]) == 0
+    assert _json_out(capsys)["steps"] == 2
+
+    # A training run folder is a checkpoint argument like its pretrained_model folder.
+    assert cli.main(["collect", f"--root={root}", f"--checkpoint={tmp_path / 'run'}", "--strategy.type=dagger",
+                     "--strategy.beta=0.5", "--episodes=2", *scene]) == 0
+    collected = _json_out(capsys)
+    assert collected["round"] == 1 and collected["episodes"] == 2 and collected["expert_labels"] == 30
+    table = read_episode_table(root)
+    assert round_table(table)["episodes"].tolist() == [2, 2]
+    assert table.loc[table.dagger_round == 1, "strategy"].unique().tolist() == ["dagger"]
+    assert table.loc[table.dagger_round == 1, "checkpoint_hash"].str.startswith("sha256:").all()
+
+    result = tmp_path / "eval.json"
+    assert cli.main(["eval", f"--checkpoint={tmp_path / 'run'}", "--eval.episodes=2", f"--output={result}",
+                     *scene]) == 0
+    printed = _json_out(capsys)
+    assert printed == json.loads(result.read_text())
+    assert printed["n_eval_episodes"] == 2 and 0 <= printed["success_ci_low"] <= printed["success_ci_high"] <= 1
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["record-demos", "--episodes=0"], "episodes=0 is invalid"),
+    (["record-demos", "--seed=-1"], "seed=-1 is invalid"),
+    (["record-demos", "--collection.num_envs=0"], "collection.num_envs=0 is invalid"),
+    (["record-demos", "--demos.execution_noise_std=-1"], "execution_noise_std"),
+    (["record-demos", "--scene.task=cube"], "Unknown task 'cube'"),
+])
+def test_bad_parameters_are_refused_before_anything_is_written(tmp_path, argv, match):
+    root = tmp_path / "never"
+    with pytest.raises(ConfigError, match=match):
+        cli.main([*argv, f"--root={root}"])
+    assert not root.exists()
+
+
+def test_info_cli(tmp_path):
+    root = resumed_dataset(tmp_path / "dagger", env_episodes(2))
+    out = subprocess.run([str(BIN / "lerobot-dagger"), "info", str(root)],
+                         capture_output=True, text=True, check=True).stdout
+    assert "3 episodes, 90 frames @ 50 fps" in out and "hg_dagger" in out
+    doc = json.loads(subprocess.run([str(BIN / "lerobot-dagger"), "info", str(root), "--json"],
+                                    capture_output=True, text=True, check=True).stdout)
+    assert [(r["dagger_round"], r["episodes"], r["interventions"]) for r in doc["rounds"]] == [(1, 2, 2), (2, 1, 1)]
+    missing = subprocess.run([str(BIN / "lerobot-dagger"), "info", str(tmp_path / "nothing")],
+                             capture_output=True, text=True)
+    assert missing.returncode == 2 and "not a LeRobot dataset" in missing.stderr
+
+
+def test_unknown_command_suggests_one(capsys):
+    assert cli.main(["colect"]) == 2
+    assert "did you mean 'collect'" in capsys.readouterr().err

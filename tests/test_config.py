@@ -1,0 +1,100 @@
+"""The stage settings and the presets: every preset parses and validates; bad values are refused naming the field."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from fixtures import tiny_run_config
+
+from lerobot_dagger.config import CollectionSettings, EvalSettings, ExpertSettings, SceneSettings, TrainSettings
+from lerobot_dagger.errors import ConfigError
+from lerobot_dagger.loop import load_config
+from lerobot_dagger.strategies import DAggerConfig
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.yaml")), ids=lambda p: p.name)
+def test_every_preset_parses(path):
+    cfg = load_config(path)
+    cfg.validate()
+    assert cfg.policy.type in ("act", "diffusion") and cfg.policy.push_to_hub is False
+
+
+def test_bad_config_values():
+    with pytest.raises(ConfigError, match=r"beta must be in \[0, 1\], got 1.5"):
+        tiny_run_config(Path("/tmp/never"), strategy=DAggerConfig(beta=1.5)).validate()
+    with pytest.raises(ConfigError, match="Unknown task 'cube'"):
+        tiny_run_config(Path("/tmp/never"), scene=SceneSettings(task="cube")).validate()
+    with pytest.raises(ConfigError, match="output_dir is required"):
+        tiny_run_config(None).validate()
+    with pytest.raises(ConfigError, match="initial_demos=0 is invalid"):
+        tiny_run_config(Path("/tmp/never"), initial_demos=0).validate()
+    with pytest.raises(ConfigError, match="train.warm_start_steps=0 is invalid"):
+        tiny_run_config(Path("/tmp/never"), train=TrainSettings(warm_start_steps=0)).validate()
+    bad = subprocess.run(
+        [sys.executable, "-m", "lerobot_dagger.cli", "run", "--output_dir=/tmp/x", "--strategy.type=dagr"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode != 0 and "dagr" in bad.stderr
+    missing = subprocess.run(
+        [sys.executable, "-m", "lerobot_dagger.cli", "collect", "--root=/tmp/does-not-exist"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert missing.returncode != 0 and "must be an existing LeRobot dataset" in missing.stderr
+
+
+@pytest.mark.parametrize(
+    "settings, match",
+    [
+        (SceneSettings(obs_type="rgb"), "scene.obs_type='rgb'"),
+        (SceneSettings(cameras=["wrist"]), r"Unknown camera\(s\) \['wrist'\]"),
+        (SceneSettings(episode_length=0), "scene.episode_length=0"),
+        (ExpertSettings(noise_std=-0.1), "expert.noise_std=-0.1"),
+        (ExpertSettings(skill=0.0), "expert.skill=0.0"),
+        (CollectionSettings(num_envs=0), "collection.num_envs=0"),
+        (CollectionSettings(post_success_steps=-1), "collection.post_success_steps=-1"),
+        (CollectionSettings(expert=ExpertSettings(delay_steps=-2)), "expert.delay_steps=-2"),
+        (TrainSettings(steps=0), "train.steps=0"),
+        (TrainSettings(batch_size=True), "train.batch_size=True"),
+        (EvalSettings(episodes=0), "eval.episodes=0"),
+        (EvalSettings(num_envs=-1), "eval.num_envs=-1"),
+    ],
+)
+def test_stage_settings_refuse_bad_values_naming_the_field(settings, match):
+    with pytest.raises(ConfigError, match=match):
+        settings.validate()
+
+
+def test_warm_started_trainings_take_their_own_step_count():
+    assert TrainSettings(steps=30, warm_start_steps=7).steps_for(warm_started=True) == 7
+    assert TrainSettings(steps=30, warm_start_steps=7).steps_for(warm_started=False) == 30
+    assert TrainSettings(steps=30).steps_for(warm_started=True) == 30
+
+
+def test_the_default_policy_is_the_presets_act():
+    """`run` without a preset trains what the CPU presets measured (not ACT's defaults)."""
+    default = load_config(CONFIGS / "transfer_cube_cpu.yaml").policy
+    from lerobot_dagger.config import default_policy
+
+    ours = default_policy()
+    for field in (
+        "dim_model",
+        "dim_feedforward",
+        "n_heads",
+        "n_encoder_layers",
+        "n_decoder_layers",
+        "chunk_size",
+        "n_action_steps",
+        "optimizer_lr",
+        "normalization_mapping",
+        "pretrained_backbone_weights",
+    ):
+        assert getattr(ours, field) == getattr(default, field), field
