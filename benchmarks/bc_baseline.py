@@ -69,19 +69,9 @@ def main() -> int:
 
     p = cfg.policy
     keys = (
-        "type",
-        "dim_model",
-        "dim_feedforward",
-        "n_heads",
-        "n_encoder_layers",
-        "n_decoder_layers",
-        "chunk_size",
-        "n_action_steps",
-        "temporal_ensemble_coeff",
-        "kl_weight",
-        "dropout",
-        "optimizer_lr",
-        "optimizer_weight_decay",
+        "type", "dim_model", "dim_feedforward", "n_heads", "n_encoder_layers", "n_decoder_layers",
+        "chunk_size", "n_action_steps", "temporal_ensemble_coeff", "kl_weight", "dropout", "optimizer_lr",
+        "optimizer_weight_decay"
     )
     policy_fields = {k: getattr(p, k) for k in keys if hasattr(p, k)}
     print(

@@ -31,7 +31,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     ),
     "eval": ("lerobot_dagger.commands:eval_main", "Success rate (Wilson 95%) of a checkpoint on held-out seeds"),
     "info": (
-        "lerobot_dagger.commands:info_main",
+        "lerobot_dagger.info:main",
         "Per-round table of a DAgger dataset (episodes, frames, labels, interventions, success)",
     ),
     "viz": (

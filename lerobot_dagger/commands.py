@@ -5,7 +5,6 @@
     lerobot-dagger collect --root=data/cube --checkpoint=outputs/train/round_00 --strategy.type=hg_dagger
     lerobot-dagger train --dataset_root=data/cube --policy.type=act --output_dir=outputs/r1 --train.steps=3000
     lerobot-dagger eval --checkpoint=outputs/r1 --scene.task=transfer_cube --eval.episodes=50
-    lerobot-dagger info data/cube [--json] [--episodes]
 
 The config-driven commands are draccus configs parsed by `lerobot.configs.parser.wrap()` (`--config_path=...yaml`
 and `--policy.type=act --policy.dim_model=128` work as in `lerobot-train`); they compose the stage settings of
@@ -14,16 +13,13 @@ and `--policy.type=act --policy.dim_model=128` work as in `lerobot-train`); they
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import json
 import logging
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import pandas as pd
 from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_dagger.collection import collect_round, collection_seed
@@ -31,7 +27,7 @@ from lerobot_dagger.config import CollectionSettings, EvalSettings, SceneSetting
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.evaluate import evaluate
 from lerobot_dagger.loop import RunConfig, read_progress, run
-from lerobot_dagger.provenance import INFO, read_episode_table, read_info, round_table
+from lerobot_dagger.provenance import INFO, read_episode_table
 from lerobot_dagger.rerun_logging import LiveView
 from lerobot_dagger.strategies import BCConfig, HGDAggerConfig, StrategyConfig
 from lerobot_dagger.training import train_policy
@@ -241,16 +237,8 @@ def train(cfg: TrainConfig) -> dict:
     missing = [name for name in ("dataset_root", "policy", "output_dir") if getattr(cfg, name) is None]
     if missing:
         raise ConfigError(f"lerobot-dagger train needs {', '.join('--' + m for m in missing)} (e.g. --policy.type=act)")
-    result = train_policy(
-        cfg.dataset_root,
-        policy=cfg.policy,
-        output_dir=cfg.output_dir,
-        settings=cfg.train,
-        repo_id=cfg.repo_id,
-        rounds=cfg.rounds,
-        init_from=cfg.init_from,
-        seed=cfg.seed,
-    )
+    result = train_policy(cfg.dataset_root, policy=cfg.policy, output_dir=cfg.output_dir, settings=cfg.train,
+                          repo_id=cfg.repo_id, rounds=cfg.rounds, init_from=cfg.init_from, seed=cfg.seed)
     return {k: v for k, v in dataclasses.asdict(result).items() if k != "losses"}
 
 
@@ -258,49 +246,3 @@ def train_main() -> int:
     """`lerobot-dagger train`."""
     logging.basicConfig(level=logging.INFO)
     return _draccus_command(lambda cfg: print(json.dumps(train(cfg), default=str)), TrainConfig)
-
-
-# -------------------------------------------------------------------------------------------------------- info
-def info_main(argv: list[str] | None = None) -> int:
-    """`lerobot-dagger info DATASET [--json] [--episodes]`: per-round table of a dataset."""
-    ap = argparse.ArgumentParser(
-        prog="lerobot-dagger info", description="Per-round summary of a lerobot-dagger dataset"
-    )
-    ap.add_argument("dataset", help="dataset root directory (the folder holding meta/info.json)")
-    ap.add_argument("--json", action="store_true", help="print JSON (rounds, totals, and episodes with --episodes)")
-    ap.add_argument("--episodes", action="store_true", help="also list every episode")
-    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
-    root = Path(args.dataset)
-    try:
-        table = read_episode_table(root)
-    except FileNotFoundError as e:
-        print(f"lerobot-dagger info: {e}", file=sys.stderr)
-        return 2
-    rounds = round_table(table)
-    info = read_info(root)
-    totals = {
-        "episodes": int(len(table)),
-        "frames": int(table["length"].sum()),
-        "fps": info["fps"],
-        "robot_type": info.get("robot_type"),
-        "rounds": int(rounds.shape[0]),
-    }
-    if args.json:
-        doc = {"dataset": str(root), "totals": totals, "rounds": json.loads(rounds.to_json(orient="records"))}
-        if args.episodes:
-            doc["episodes"] = json.loads(table.to_json(orient="records"))
-        print(json.dumps(doc, indent=2))
-        return 0
-    print(
-        f"{root}: {totals['episodes']} episodes, {totals['frames']} frames @ {totals['fps']} fps, "
-        f"robot {totals['robot_type']}"
-    )
-    if rounds.empty:
-        print("(no episodes)")
-    else:
-        show = rounds.copy()
-        show["success_rate"] = show["success_rate"].map(lambda v: "-" if pd.isna(v) else f"{v:.2f}")
-        print(show.to_string(index=False))
-    if args.episodes:
-        print(table.drop(columns=["extra", "recorded_at"]).to_string(index=False))
-    return 0
