@@ -1,0 +1,45 @@
+"""Benchmark scripts at tiny size: they run end to end on real physics, datasets and trainer, and write what they
+claim (rows, plot)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+from fixtures import tiny_run_config
+
+from lerobot_dagger.config import SceneSettings, TrainSettings
+from lerobot_dagger.loop import save_config
+from lerobot_dagger.provenance import read_episode_table
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bc_scaling_nested_demos_rows_and_plot(tmp_path, capsys):
+    bc_scaling = _script("bc_scaling")
+    assert bc_scaling.demo_rounds([5, 10, 20, 50]) == [(0, 5), (1, 5), (2, 10), (3, 30)]
+    preset = tmp_path / "tiny.json"
+    save_config(tiny_run_config(None, scene=SceneSettings(episode_length=12),
+                                train=TrainSettings(steps=2, batch_size=4, log_freq=1)), preset)
+    out = tmp_path / "out"
+    args = ["--configs", str(preset), "--demos", "1", "2", "--seeds", "3", "--eval-episodes", "2", "--out", str(out)]
+    assert bc_scaling.main(args) == 0
+    rows = [json.loads(line) for line in (out / "bc_scaling.jsonl").read_text().splitlines()]
+    assert [(r["seed"], r["demos"]) for r in rows] == [(3, 1), (3, 2)]
+    assert rows[0]["demo_frames"] < rows[1]["demo_frames"]  # trained on the nested 1- and 2-demo sets
+    assert all(r["n_eval_episodes"] == 2 and r["train_steps"] == 2 for r in rows)
+    table = read_episode_table(out / "tiny" / "seed3" / "demos")
+    assert table["dagger_round"].tolist() == [0, 1] and table["seed"].tolist() == [300000, 301000]
+    assert (out / "bc_scaling.png").stat().st_size > 0
+    # A second call reuses every row (nothing is retrained) and prints the same table.
+    assert bc_scaling.main(args) == 0
+    assert len((out / "bc_scaling.jsonl").read_text().splitlines()) == 2
+    assert "seed" in capsys.readouterr().out
