@@ -4,13 +4,18 @@ What it measures, per task (real physics, no rendering, one process):
 
 1. Success from reset: `env.reset(seed=s)` for s in [seed0, seed0 + N), the expert acts until `is_success` or
    400 steps.
-2. Recovery: from off-distribution states. For seed s (from reset(seed=s)), a perturbing policy runs for
-   k ~ U{50..150} steps (k from `np.random.default_rng(s)`): even seeds "noisy expert" (expert actions plus
-   N(0, 0.25 rad) noise on every dimension, the gripper noise in normalized units), odd seeds "random smooth
-   joint targets" (a plausible bad policy, not joint-limit slamming: every 25 steps a new waypoint uniform
-   within 30% of the action range around the start pose, approached along a smooth cosine ramp from the
-   previous one; gripper waypoints uniform in [0, 1]). Then the clean expert takes over for a full 400-step
-   budget. A handed-over state counts as unrecoverable, decided from that state alone, when an object is off
+2. Recovery: from off-distribution states, under every perturbation family of `--families` (each on every seed).
+   For seed s (from reset(seed=s)), a perturbing policy runs for k steps (k and all noise from
+   `np.random.default_rng(s)`), then the clean expert takes over with a fresh 400-step budget (also reported:
+   success within the original episode, i.e. 400 - k steps). Families:
+   - "noisy_expert": k ~ U{50..150}, expert actions plus N(0, 0.25 rad) noise on every dimension (the gripper
+     noise in normalized units);
+   - "random_targets": k ~ U{50..150}, random smooth joint targets (a plausible bad policy, not joint-limit
+     slamming: every 25 steps a new waypoint uniform within 30% of the action range around the start pose,
+     approached along a smooth cosine ramp from the previous one; gripper waypoints uniform in [0, 1]);
+   - "early_noise": k ~ U{50..100} (1-2 s) from the first step, white noise N(0, 0.1 rad) on the expert's own
+     actions.
+   A handed-over state counts as unrecoverable, decided from that state alone, when an object is off
    the table or out of both arms' reach (centre outside x ∈ [-0.3, 0.3], y ∈ [0.25, 0.75], or below the
    table top), the perturbation made the physics unstable, or it drove the physics into a state no rigid
    robot can be in: an arm link sunk more than half-way (TABLE_SINK m) into the 3 cm table slab (MuJoCo's
@@ -24,7 +29,8 @@ What it measures, per task (real physics, no rendering, one process):
 4. Action space: every expert action of parts 1 and 2 is checked against `env.unwrapped.action_space`.
 
 Usage:
-    MUJOCO_GL=egl python benchmarks/expert_quality.py [--seeds 200] [--tasks transfer_cube insertion]
+    MUJOCO_GL=egl python benchmarks/expert_quality.py [--seeds 200] [--tasks transfer_cube insertion] \
+        [--families noisy_expert random_targets early_noise]
 """
 
 from __future__ import annotations
@@ -39,11 +45,10 @@ from tqdm import tqdm
 from lerobot_dagger.envs import EPISODE_LENGTH, TASKS, make_env, make_expert
 from lerobot_dagger.envs.aloha.robot import START_ARM_POSE
 
-#: Perturbation settings (see the module docstring).
-NOISE_STD = 0.25
+#: Perturbation families (see the module docstring): steps range and expert-noise std (None: random targets).
+FAMILIES = {"noisy_expert": ((50, 150), 0.25), "random_targets": ((50, 150), None), "early_noise": ((50, 100), 0.1)}
 RANDOM_TARGET_FRACTION = 0.3
 RANDOM_TARGET_PERIOD = 25
-PERTURB_STEPS = (50, 150)
 #: Depth (m) of table penetration by an arm link (half the slab), and of a finger-slide joint-limit
 #: violation, beyond which a handed-over state is physically impossible (see the module docstring).
 TABLE_SINK = 0.015
@@ -60,11 +65,11 @@ def in_space(space, action) -> bool:
     return bool(space.contains(np.asarray(action, dtype=np.float32)))
 
 
-def run_expert(env, expert, steps, times=None) -> tuple[bool, int]:
-    """Expert acts until success or `steps`; returns (success, actions outside the action space)."""
+def run_expert(env, expert, steps, times=None) -> tuple[bool, int, int]:
+    """Expert acts until success or `steps`; returns (success, actions outside the action space, steps used)."""
     u = env.unwrapped
     outside = 0
-    for _ in range(steps):
+    for t in range(steps):
         state = u.get_state()
         t0 = time.perf_counter()
         action = expert.act(state)
@@ -73,8 +78,8 @@ def run_expert(env, expert, steps, times=None) -> tuple[bool, int]:
         outside += not in_space(u.action_space, action)
         _, _, _, _, info = env.step(action)
         if info["is_success"]:
-            return True, outside
-    return False, outside
+            return True, outside, t + 1
+    return False, outside, steps
 
 
 def objects_reachable(qpos: np.ndarray, n_objects: int) -> bool:
@@ -102,20 +107,21 @@ def physically_impossible(model, data) -> bool:
     return False
 
 
-def perturb(env, expert, seed: int) -> tuple[str, int]:
-    """Run the perturbing policy; returns (outcome, steps), outcome in {'ok', 'solved', 'unstable',
+def perturb(env, expert, seed: int, family: str) -> tuple[str, int]:
+    """Run the perturbing policy of `family`; returns (outcome, steps), outcome in {'ok', 'solved', 'unstable',
     'out_of_reach', 'impossible'} (the last three: unrecoverable)."""
     u = env.unwrapped
     rng = np.random.default_rng(seed)
-    steps = int(rng.integers(PERTURB_STEPS[0], PERTURB_STEPS[1] + 1))
+    (lo_steps, hi_steps), noise_std = FAMILIES[family]
+    steps = int(rng.integers(lo_steps, hi_steps + 1))
     low, high = u.action_space.low.astype(np.float64), u.action_space.high.astype(np.float64)
     center, half = start_action(), RANDOM_TARGET_FRACTION * (high - low) / 2
     previous = target = center
     info = {"is_success": False}
     try:
         for t in range(steps):
-            if seed % 2 == 0:
-                action = expert.act(u.get_state()) + rng.normal(0.0, NOISE_STD, size=14)
+            if noise_std is not None:
+                action = expert.act(u.get_state()) + rng.normal(0.0, noise_std, size=14)
             else:
                 phase = t % RANDOM_TARGET_PERIOD
                 if phase == 0:
@@ -136,11 +142,47 @@ def perturb(env, expert, seed: int) -> tuple[str, int]:
     return "ok", steps
 
 
+def recovery(env, expert, seeds, family: str) -> dict:
+    """Perturb then hand over to the expert on every seed; counts of outcomes and recoveries."""
+    out = {"outcomes": dict.fromkeys(("ok", "solved", "unstable", "out_of_reach", "impossible"), 0),
+           "recovered": 0, "recovered_in_episode": 0, "impossible_recovered": 0, "failed": [], "outside": 0}
+    for s in tqdm(seeds, desc=f"recovery ({family})", leave=False):
+        env.reset(seed=s)
+        outcome, steps = perturb(env, expert, s, family)
+        out["outcomes"][outcome] += 1
+        if outcome not in ("ok", "impossible"):
+            continue
+        ok, n_outside, used = run_expert(env, expert, EPISODE_LENGTH)
+        out["outside"] += n_outside
+        if outcome == "impossible":  # not counted, but reported: how the expert fares there anyway
+            out["impossible_recovered"] += ok
+            continue
+        out["recovered"] += ok
+        out["recovered_in_episode"] += ok and steps + used <= EPISODE_LENGTH
+        if not ok:
+            out["failed"].append(s)
+    return out
+
+
+def report(family: str, r: dict, n: int) -> None:
+    o = r["outcomes"]
+    rec_n = o["ok"]
+    unrecoverable = o["unstable"] + o["out_of_reach"] + o["impossible"]
+    pct = 100 * r["recovered"] / max(rec_n, 1)
+    print(f"  recovery ({family}): {r['recovered']}/{rec_n} = {pct:.1f}% of recoverable states with a fresh "
+          f"{EPISODE_LENGTH}-step budget, {r['recovered_in_episode']}/{rec_n} within the original episode; "
+          f"unrecoverable {unrecoverable}/{n} (unstable {o['unstable']}, object out of reach {o['out_of_reach']}, "
+          f"arm in the table / finger off its range {o['impossible']}), already solved {o['solved']}/{n}; "
+          f"failed seeds: {r['failed']}; from the impossible states anyway: {r['impossible_recovered']}/"
+          f"{o['impossible']}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, default=200, help="episodes per task and measurement")
     parser.add_argument("--seed0", type=int, default=0, help="first seed")
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
+    parser.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES))
     args = parser.parse_args()
     seeds = range(args.seed0, args.seed0 + args.seeds)
 
@@ -154,52 +196,23 @@ def main() -> None:
         reset_ok = []
         for s in tqdm(seeds, desc=f"{task}: from reset", leave=False):
             env.reset(seed=s)
-            ok, out = run_expert(env, expert, EPISODE_LENGTH, times)
+            ok, out, _ = run_expert(env, expert, EPISODE_LENGTH, times)
             reset_ok.append(ok)
             outside += out
-        outcomes = {"ok": 0, "solved": 0, "unstable": 0, "out_of_reach": 0, "impossible": 0}
-        recovered = impossible_recovered = 0
-        failed_recovery = []
-        for s in tqdm(seeds, desc=f"{task}: recovery", leave=False):
-            env.reset(seed=s)
-            outcome, _ = perturb(env, expert, s)
-            outcomes[outcome] += 1
-            if outcome == "ok":
-                ok, out = run_expert(env, expert, EPISODE_LENGTH)
-                recovered += ok
-                outside += out
-                if not ok:
-                    failed_recovery.append(s)
-            elif outcome == "impossible":  # not counted, but reported: how the expert fares there anyway
-                ok, out = run_expert(env, expert, EPISODE_LENGTH)
-                impossible_recovered += ok
-                outside += out
+        results = {family: recovery(env, expert, seeds, family) for family in args.families}
         env.close()
 
         n = len(seeds)
         ms = 1000 * np.asarray(times)
         failed_reset = [s for s, ok in zip(seeds, reset_ok, strict=True) if not ok]
-        rec_n = outcomes["ok"]
-        unrecoverable = outcomes["unstable"] + outcomes["out_of_reach"] + outcomes["impossible"]
         print(f"== {task} ({n} seeds from {args.seed0})")
-        print(f"  success from reset:   {sum(reset_ok)}/{n} = {100 * np.mean(reset_ok):.1f}%  failed seeds: "
-            f"{failed_reset}")
-        print(
-            f"  recovery:             {recovered}/{rec_n} = {100 * recovered / max(rec_n, 1):.1f}% of recoverable "
-                f"states; "
-            f"unrecoverable {unrecoverable}/{n} = {100 * unrecoverable / n:.1f}% (unstable {outcomes['unstable']}, "
-            f"object out of reach {outcomes['out_of_reach']}, arm in the table / finger off its range "
-            f"{outcomes['impossible']}), "
-            f"already solved {outcomes['solved']}/{n}; failed seeds: {failed_recovery}"
-        )
-        print(
-            f"  (from the arm-in-the-table / finger-off-range states anyway: "
-                f"{impossible_recovered}/{outcomes['impossible']})"
-        )
-        print(
-            f"  label cost (act):     p50 {np.percentile(ms, 50):.3f} ms, p95 {np.percentile(ms, 95):.3f} ms over "
-                f"{len(ms)} calls"
-        )
+        print(f"  success from reset: {sum(reset_ok)}/{n} = {100 * np.mean(reset_ok):.1f}%; failed seeds: "
+              f"{failed_reset}")
+        for family, r in results.items():
+            report(family, r, n)
+            outside += r["outside"]
+        print(f"  label cost (act): p50 {np.percentile(ms, 50):.3f} ms, p95 {np.percentile(ms, 95):.3f} ms over "
+              f"{len(ms)} calls")
         print(f"  actions outside action_space: {outside}")
 
 
