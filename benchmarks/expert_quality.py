@@ -30,7 +30,7 @@ What it measures, per task (real physics, no rendering, one process):
 
 Usage:
     MUJOCO_GL=egl python benchmarks/expert_quality.py [--seeds 200] [--tasks transfer_cube insertion] \
-        [--families noisy_expert random_targets early_noise]
+        [--families noisy_expert random_targets early_noise] [--grasp-hysteresis]
 """
 
 from __future__ import annotations
@@ -183,6 +183,7 @@ def main() -> None:
     parser.add_argument("--seed0", type=int, default=0, help="first seed")
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     parser.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES))
+    parser.add_argument("--grasp-hysteresis", action="store_true", help="the expert option of the insertion preset")
     args = parser.parse_args()
     seeds = range(args.seed0, args.seed0 + args.seeds)
 
@@ -190,7 +191,7 @@ def main() -> None:
     print()
     for task in args.tasks:
         env = make_env(task)
-        expert = make_expert(task)
+        expert = make_expert(task, grasp_hysteresis=args.grasp_hysteresis)
         times: list[float] = []
         outside = 0
         reset_ok = []
@@ -205,7 +206,7 @@ def main() -> None:
         n = len(seeds)
         ms = 1000 * np.asarray(times)
         failed_reset = [s for s, ok in zip(seeds, reset_ok, strict=True) if not ok]
-        print(f"== {task} ({n} seeds from {args.seed0})")
+        print(f"== {task} ({n} seeds from {args.seed0}, grasp_hysteresis={args.grasp_hysteresis})")
         print(f"  success from reset: {sum(reset_ok)}/{n} = {100 * np.mean(reset_ok):.1f}%; failed seeds: "
               f"{failed_reset}")
         for family, r in results.items():

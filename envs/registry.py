@@ -109,13 +109,12 @@ def make_env(task: str, obs_type: str = "state", *, max_episode_steps: int = EPI
 
 def make_expert(
     task: str, *, noise_std: float = 0.0, delay_steps: int = 0, skill: float = 1.0, seed: int | None = None,
-    break_friction: bool = False,
+    break_friction: bool = False, grasp_hysteresis: bool = False,
 ) -> Expert:
     """The closed-loop scripted expert of task `task` ('transfer_cube' / 'insertion'); see `Expert` for the options."""
     spec = get_task(task)
-    return spec.expert(
-        spec, noise_std=noise_std, delay_steps=delay_steps, skill=skill, seed=seed, break_friction=break_friction
-    )
+    return spec.expert(spec, noise_std=noise_std, delay_steps=delay_steps, skill=skill, seed=seed,
+                       break_friction=break_friction, grasp_hysteresis=grasp_hysteresis)
 
 
 def _register_gym_ids() -> None:

@@ -94,6 +94,8 @@ class ExpertSettings:
     skill: float = 1.0
     # Labels that push friction-stalled shoulder / elbow joints a full dead band.
     break_friction: bool = False
+    # Consistent labels at the grasp's thresholds (a closing grip keeps closing, a descent keeps descending).
+    grasp_hysteresis: bool = False
 
     def validate(self) -> None:
         _require(math.isfinite(self.noise_std) and self.noise_std >= 0, "expert.noise_std", self.noise_std,
@@ -105,7 +107,7 @@ class ExpertSettings:
     def make(self, task: str):
         """The expert of `task` with these options (its noise reseeded per episode by the rollout)."""
         return envs.make_expert(task, noise_std=self.noise_std, delay_steps=self.delay_steps, skill=self.skill,
-                                seed=0, break_friction=self.break_friction)
+                                seed=0, break_friction=self.break_friction, grasp_hysteresis=self.grasp_hysteresis)
 
 
 @dataclass

@@ -294,3 +294,35 @@ def test_break_friction_pushes_resting_joints_a_dead_band():
     np.testing.assert_array_equal(pushing.act(state), pushing.act(state))  # still a function of the state
     ok, _, _ = _run(env, pushing)
     assert ok
+
+
+def _gripper_reversals(task: str, seed: int, **options) -> tuple[bool, int]:
+    """(success, how often a gripper label flips from closed back to open and closed again) of one expert episode."""
+    env, expert = make_env(task), make_expert(task, **options)
+    env.reset(seed=seed)
+    labels, success = [], False
+    for _ in range(EPISODE_LENGTH):
+        action = expert.act(env.unwrapped.get_state())
+        labels.append(action[list(GRIPPER_DIMS)] < 0.5)
+        _, _, _, _, info = env.step(action)
+        if info["is_success"]:
+            success = True
+            break
+    env.close()
+    closed = np.array(labels)
+    flips = 0
+    for arm in range(closed.shape[1]):
+        c = closed[:, arm]
+        first = np.flatnonzero(c)
+        if first.size:  # open labels between the first close and the last close: re-opened and closed again
+            window = c[first[0]:first[-1] + 1]
+            flips += int(np.count_nonzero(window[1:] & ~window[:-1]))
+    return success, flips
+
+
+def test_grasp_hysteresis_keeps_success_and_steadies_the_gripper_labels():
+    """With `grasp_hysteresis` the expert still solves insertion, and its gripper labels flip back less often."""
+    plain = [_gripper_reversals("insertion", s) for s in range(3)]
+    steady = [_gripper_reversals("insertion", s, grasp_hysteresis=True) for s in range(3)]
+    assert all(ok for ok, _ in plain + steady)
+    assert sum(f for _, f in steady) < sum(f for _, f in plain)

@@ -178,3 +178,18 @@ def test_stock_lerobot_eval_runs_our_env_and_checkpoints(tiny_run, tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
+
+
+def test_insertion_preset_runs_end_to_end_at_tiny_size(tmp_path):
+    """The measured insertion setting (expert options, post-success steps, strategy, view) runs through the loop."""
+    overrides = ["--scene.episode_length=15", "--initial_demos=1", "--rounds=1", "--episodes_per_round=1",
+                 "--eval.episodes=1", "--train.steps=2", "--train.warm_start_steps=1", "--train.batch_size=4",
+                 "--policy.dim_model=32", "--policy.dim_feedforward=64", "--policy.n_heads=2",
+                 "--policy.n_encoder_layers=1", "--policy.n_vae_encoder_layers=1", "--policy.chunk_size=5",
+                 "--policy.n_action_steps=5", f"--output_dir={tmp_path / 'ins'}"]
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs/insertion_cpu.yaml", overrides)
+    out = run(cfg)
+    table = read_episode_table(out / "dataset")
+    assert round_table(table)["episodes"].tolist() == [1, 1]
+    assert table["task"].unique().tolist() == ["Insert the peg into the socket"]
+    assert [json.loads(line)["round"] for line in (out / "metrics.jsonl").read_text().splitlines()] == [0, 1]

@@ -27,6 +27,8 @@ if TYPE_CHECKING:
 OPEN, CLOSED = 1.0, 0.0
 #: Finger slide (m) above which the gripper counts as open enough to descend around an object.
 SLIDE_OPEN = 0.048
+#: `grasp_hysteresis`: a finger slide (m) below this one (an open gripper rests at ~0.057) has begun to close.
+SLIDE_CLOSING = 0.0555
 #: Finger slide speed (m/s) below which a closing grip has settled.
 SLIDE_SETTLED = 0.02
 #: Max tool-point displacement (m) and rotation (rad) commanded per 50 Hz step at skill 1: small steps keep the
@@ -63,6 +65,10 @@ HOME_ALIGN = 0.9
 HOME_DONE = 0.3
 #: Tool within this distance (m) of its grasp point: close the gripper.
 GRASP_TOL = 0.012
+#: `grasp_hysteresis`: a closing grip continues within this distance (m) of the grasp point, and a tool below
+#: its hover height continues its descent within this horizontal error (m).
+HYSTERESIS_GRASP_TOL = 0.02
+HYSTERESIS_DESCEND_TOL = 0.015
 #: Height (m) above the object of the pre-grasp hover pose.
 HOVER = 0.08
 #: Tool-point target jitter (m) at skill 0; scaled by (1 - skill).
@@ -150,13 +156,20 @@ class Expert:
             0.04-0.075 rad), command a full dead band towards the target. Off: the label is the small step from the
             current pose, which a friction-stalled arm does not follow, so DAgger labels taken at a learner's
             stalled states teach the stall. Still a pure function of the state (qvel is part of it).
+        grasp_hysteresis: consistent labels at the grasp's thresholds, from the state alone: an arm whose fingers
+            have begun to close (slide below SLIDE_CLOSING, or closing faster than SLIDE_SETTLED) within
+            HYSTERESIS_GRASP_TOL of the grasp point keeps closing (rising 1 cm when its fingertips touch the table),
+            and a tool already below its hover height keeps descending within HYSTERESIS_DESCEND_TOL horizontally.
+            Off: states on either side of the 1.2 cm / 1 cm thresholds, or of the fingertips' first table touch,
+            get opposite labels (close / re-open, descend / rise), which a learner averages into half-closed,
+            hovering commands.
     """
 
     IK_SETTINGS = IKSettings()
 
     def __init__(
         self, task: TaskSpec, *, noise_std: float = 0.0, delay_steps: int = 0, skill: float = 1.0,
-        seed: int | None = None, break_friction: bool = False,
+        seed: int | None = None, break_friction: bool = False, grasp_hysteresis: bool = False,
     ):
         if not isinstance(self, task.expert):
             raise ValueError(f"{type(self).__name__} cannot label task {task.name!r}, whose expert is "
@@ -172,6 +185,7 @@ class Expert:
         self.skill = float(skill)
         self.seed = seed
         self.break_friction = bool(break_friction)
+        self.grasp_hysteresis = bool(grasp_hysteresis)
         self.rng = np.random.default_rng(seed)
         self.task = task
         self.model = load_model(task.mjcf)
@@ -432,15 +446,22 @@ class Expert:
         horizontal = norm(offset[:2])
         if tool["grasp"]:
             return Plan(ArmPhase.CLOSE, grasp_pos, rot, CLOSED)
+        not_missed = tool["slide"] > grip_slide(width) - 0.004
+        closing = self.grasp_hysteresis and (tool["slide"] < SLIDE_CLOSING or tool["slide_vel"] < -SLIDE_SETTLED)
+        keep_closing = closing and not_missed and norm(offset) < HYSTERESIS_GRASP_TOL
         if tool["on_table"]:
+            if keep_closing:  # fingertips on the table while closing: rise a little and go on closing
+                return Plan(ArmPhase.CLOSE, tool["pos"] + np.array([0.0, 0.0, 0.01]), rot, CLOSED)
             # Fingers stuck on the table (they cannot close there): lift straight up, open.
             return Plan(ArmPhase.REACH, tool["pos"] + np.array([0.0, 0.0, 0.03]), rot, OPEN)
-        if norm(offset) < GRASP_TOL and tool["slide"] > grip_slide(width) - 0.004:
+        if keep_closing or (not_missed and norm(offset) < GRASP_TOL):
             return Plan(ArmPhase.CLOSE, grasp_pos, rot, CLOSED)
         hover_pos = grasp_pos + np.array([0.0, 0.0, hover])
-        if horizontal < 0.01 and -0.005 < offset[2] < hover + 0.02 and tool["slide"] > SLIDE_OPEN:
+        descending = self.grasp_hysteresis and offset[2] < hover - 0.01
+        reach = HYSTERESIS_DESCEND_TOL if descending else 0.01
+        if horizontal < reach and -0.005 < offset[2] < hover + 0.02 and tool["slide"] > SLIDE_OPEN:
             return Plan(ArmPhase.DESCEND, grasp_pos, rot, OPEN)
-        if offset[2] < 0.6 * hover and horizontal > 0.01:
+        if offset[2] < 0.6 * hover and horizontal > reach:
             # Low and off to the side (e.g. after a missed grasp): go up first.
             up = np.array([tool["pos"][0], tool["pos"][1], grasp_pos[2] + hover])
             return Plan(ArmPhase.REACH, up, rot, OPEN)
