@@ -1,10 +1,15 @@
 # Insertion, state observations, a small ACT on CPU (2 cores): 4 rounds of HG-DAgger after 20 demos.
-# The transfer-cube preset's policy and training; BC on 50 demos does not learn insertion yet (README).
+# The transfer-cube preset's policy and training, with consistent grasp labels and 5 post-success steps (insertion's
+# expert lets go right after success). BC on 50 demos does not learn insertion yet (README, Benchmarks).
 output_dir: outputs/insertion_cpu
 scene:
   task: insertion
   obs_type: state
   episode_length: 400
+collection:
+  expert:
+    grasp_hysteresis: true
+  post_success_steps: 5
 initial_demos: 20
 rounds: 4
 episodes_per_round: 10
