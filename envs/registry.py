@@ -30,7 +30,6 @@ class TaskSpec:
 
     Attributes:
         name: task name, as `make_env` / `make_expert` / the CLI take it ('transfer_cube').
-        gym_id: its registered Gymnasium id ('lerobot_dagger/TransferCube-v0').
         lerobot_task: its `--env.task` value of LeRobot's `--env.type=aloha_dagger` ('TransferCube-v0').
         mjcf: gym-aloha's MJCF file of the scene (joint-position control variant).
         env_state_dim: size of `environment_state`, the object part of qpos (7 per free object).
@@ -40,7 +39,6 @@ class TaskSpec:
     """
 
     name: str
-    gym_id: str
     lerobot_task: str
     mjcf: str
     env_state_dim: int
@@ -48,13 +46,17 @@ class TaskSpec:
     behaviour: AlohaTask
     expert: type[Expert]
 
+    @property
+    def gym_id(self) -> str:
+        """Its registered Gymnasium id ('lerobot_dagger/TransferCube-v0'): the LeRobot task under this package."""
+        return f"lerobot_dagger/{self.lerobot_task}"
+
 
 TASKS: dict[str, TaskSpec] = {
     spec.name: spec
     for spec in (
         TaskSpec(
             name="transfer_cube",
-            gym_id="lerobot_dagger/TransferCube-v0",
             lerobot_task="TransferCube-v0",
             mjcf="bimanual_viperx_transfer_cube.xml",
             env_state_dim=7,
@@ -64,7 +66,6 @@ TASKS: dict[str, TaskSpec] = {
         ),
         TaskSpec(
             name="insertion",
-            gym_id="lerobot_dagger/Insertion-v0",
             lerobot_task="Insertion-v0",
             mjcf="bimanual_viperx_insertion.xml",
             env_state_dim=14,

@@ -22,6 +22,7 @@ from lerobot_dagger.errors import DatasetMismatchError
 from lerobot_dagger.lerobot_compat.dataset_fixes import fix_meta_episode_pointers, restore_nans
 from lerobot_dagger.provenance import (
     atomic_write_bytes,
+    atomic_write_parquet,
     derive_episode_table,
     episodes_for_rounds,
     episodes_up_to_round,
@@ -105,15 +106,6 @@ def _copy_tree(src: Path, dst: Path) -> None:
 
 
 
-def _write_table(path: Path, table) -> None:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    out = pa.BufferOutputStream()
-    pq.write_table(table, out, compression="snappy")
-    atomic_write_bytes(path, out.getvalue().to_pybytes())
-
-
 def _backfill_features(src: Path, feats: dict, mode: str | None, target_features: dict | None) -> list[str]:
     """Add the missing DAgger features to `feats` (in place) and take the names of `target_features`;
     returns the added keys. Raises before anything is written if dtypes / shapes disagree."""
@@ -176,14 +168,14 @@ def _backfill_dataset(src: Path, dst: Path, *, mode: str | None, dagger_round: i
             m = eps == ep
             ep_stats[int(ep)] = compute_episode_stats({k: cols[k][m] for k in recompute}, rec_feats)
         table = table.select([k for k in hf_features if k in table.column_names])
-        _write_table(p, table.cast(hf_features.arrow_schema))
+        atomic_write_parquet(p, table.cast(hf_features.arrow_schema))
     # Per-episode stats columns of the new features, then the dataset stats.
     for p in sorted((dst / "meta/episodes").rglob("*.parquet")):
         df = pd.read_parquet(p)
         for k in recompute:
             for stat in next(iter(ep_stats.values()))[k]:
                 df[f"stats/{k}/{stat}"] = [np.asarray(ep_stats[int(e)][k][stat]).tolist() for e in df["episode_index"]]
-        _write_table(p, pa.Table.from_pandas(df, preserve_index=False))
+        atomic_write_parquet(p, pa.Table.from_pandas(df, preserve_index=False))
     stats = load_stats(dst) or {}
     stats.update(aggregate_stats([{k: s[k] for k in recompute} for s in ep_stats.values()]) if ep_stats else {})
     write_stats(stats, dst)

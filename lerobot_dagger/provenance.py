@@ -156,6 +156,16 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+def atomic_write_parquet(path: Path, table) -> None:
+    """Replace the parquet file `path` with the arrow `table` (snappy), atomically (`atomic_write_bytes`)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    out = pa.BufferOutputStream()
+    pq.write_table(table, out, compression="snappy")
+    atomic_write_bytes(path, out.getvalue().to_pybytes())
+
+
 def read_info(root: Path) -> dict:
     """`meta/info.json`, or the info held in the backup `meta/dagger_info.json` when it is missing or torn.
 

@@ -13,7 +13,6 @@ import torch
 from fixtures import (
     CHUNK,
     SEGMENTS_REPO_ID,
-    segments_dataset,
     stock_dataset,
     tiny_training_act,
 )
@@ -24,11 +23,6 @@ from lerobot_dagger.lerobot_compat.trainer import trainer_hooks
 from lerobot_dagger.schema import dagger_features, observation_features
 from lerobot_dagger.training import train_policy, training_episodes
 from lerobot_dagger.training_view import TrainingView
-
-
-@pytest.fixture(scope="module")
-def dataset_root(tmp_path_factory) -> Path:
-    return segments_dataset(tmp_path_factory.mktemp("ds") / "dagger")
 
 
 def test_round_selection(dataset_root):

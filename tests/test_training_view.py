@@ -8,7 +8,6 @@ expert label without intervention).
 from __future__ import annotations
 
 import pickle
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,11 +25,6 @@ from fixtures import (
 from lerobot_dagger.config import TrainingViewConfig
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.training_view import TrainingView, WeightedFrameSampler
-
-
-@pytest.fixture(scope="module")
-def dataset_root(tmp_path_factory) -> Path:
-    return segments_dataset(tmp_path_factory.mktemp("ds") / "dagger")
 
 
 # ---------------------------------------------------------------------------------------------------------------

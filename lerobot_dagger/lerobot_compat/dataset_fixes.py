@@ -14,16 +14,7 @@ import json
 import re
 from pathlib import Path
 
-from lerobot_dagger.provenance import atomic_write_bytes
-
-
-def _rewrite(path: Path, table) -> None:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    out = pa.BufferOutputStream()
-    pq.write_table(table, out, compression="snappy")
-    atomic_write_bytes(path, out.getvalue().to_pybytes())
+from lerobot_dagger.provenance import atomic_write_parquet
 
 
 def fix_meta_episode_pointers(root: Path) -> None:
@@ -39,7 +30,7 @@ def fix_meta_episode_pointers(root: Path) -> None:
             continue
         for c, v in cols.items():
             t = t.set_column(t.schema.get_field_index(c), c, pa.array([v] * len(t), pa.int64()))
-        _rewrite(p, t)
+        atomic_write_parquet(p, t)
 
 
 def restore_nans(root: str | Path) -> int:
@@ -76,6 +67,6 @@ def restore_nans(root: str | Path) -> int:
                         chunks.append(pa.ListArray.from_arrays(ch.offsets, vals))
                 t = t.set_column(i, f, pa.chunked_array(chunks, f.type))
         if changed:
-            _rewrite(p, t.cast(schema_))
+            atomic_write_parquet(p, t.cast(schema_))
             n += 1
     return n
