@@ -82,14 +82,9 @@ def main() -> None:
         f"preset {args.config_path} overrides {args.overrides} torch threads {args.threads}; "
         f"eval on held-out seeds, Wilson 95% intervals"
     )
-    print(f"{'strategy':<12}{'round':>6}{'labels':>10}{'success':>10}{'95% CI':>16}")
+    print(HEADER)
     for path in metrics:
-        for line in path.read_text().splitlines():
-            m = json.loads(line)
-            ci = f"[{m['success_ci_low']:.2f}, {m['success_ci_high']:.2f}]"
-            print(
-                f"{m['strategy']:<12}{m['round']:>6}{m['cumulative_expert_labels']:>10}{m['success_rate']:>10.2f}{ci:>16}"
-            )
+        print_rows([json.loads(line) for line in path.read_text().splitlines()])
     print(f"plot: {png}")
     if args.reeval > 0:
         reevaluate(
@@ -100,6 +95,21 @@ def main() -> None:
             num_envs=args.reeval_envs,
             title=f"{args.config_path.name}: success on {args.reeval} held-out seeds vs expert labels",
         )
+
+
+HEADER = f"{'strategy':<16}{'round':>6}{'labels':>10}{'switches':>10}{'gated':>8}{'success':>10}{'95% CI':>16}"
+
+
+def print_rows(rows: list[dict]) -> None:
+    """One line per round: cumulative expert labels and context switches (per strategy, in row order), the
+    fraction of steps a learned gate gave the expert, success and its interval."""
+    switches: dict[str, int] = {}
+    for m in rows:
+        switches[m["strategy"]] = switches.get(m["strategy"], 0) + int(m.get("context_switches", 0))
+        gated = f"{m['gate_fraction_gated']:.2f}" if "gate_fraction_gated" in m else "-"
+        ci = f"[{m['success_ci_low']:.2f}, {m['success_ci_high']:.2f}]"
+        print(f"{m['strategy']:<16}{m['round']:>6}{m['cumulative_expert_labels']:>10}{switches[m['strategy']]:>10}"
+              f"{gated:>8}{m['success_rate']:>10.2f}{ci:>16}")
 
 
 def reevaluate(configs, metrics, n: int, path: Path, *, title: str, num_envs: int = 1) -> None:
@@ -116,7 +126,7 @@ def reevaluate(configs, metrics, n: int, path: Path, *, title: str, num_envs: in
     done = {key(r): r for r in map(json.loads, path.read_text().splitlines())} if path.exists() else {}
     rows = []
     print(f"re-evaluation on eval_seeds(seed, {n}), Wilson 95% intervals")
-    print(f"{'strategy':<12}{'round':>6}{'labels':>10}{'success':>10}{'95% CI':>16}")
+    print(HEADER)
     for cfg, metrics_path in zip(configs, metrics):
         progress = json.loads((cfg.output_dir / "progress.json").read_text())
         for line in metrics_path.read_text().splitlines():
@@ -132,10 +142,7 @@ def reevaluate(configs, metrics, n: int, path: Path, *, title: str, num_envs: in
                 )
                 row = m | ev.as_dict()
             rows.append(row)
-            ci = f"[{row['success_ci_low']:.2f}, {row['success_ci_high']:.2f}]"
-            print(
-                f"{row['strategy']:<12}{row['round']:>6}{row['cumulative_expert_labels']:>10}{row['success_rate']:>10.2f}{ci:>16}"
-            )
+    print_rows(rows)
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     png = plot_runs([path], path.with_name(f"dagger_vs_bc_reeval_{n}.png"), title=title)
     print(f"re-evaluation: {path}; plot: {png}")

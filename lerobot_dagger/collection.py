@@ -16,6 +16,7 @@ from tqdm import tqdm
 from lerobot_dagger.checkpoints import checkpoint_hash
 from lerobot_dagger.config import CollectionSettings, SceneSettings
 from lerobot_dagger.errors import ConfigError
+from lerobot_dagger.gating.bundle import GateBundle, bundle_hash
 from lerobot_dagger.provenance import INFO, EpisodeMeta, read_episode_table
 from lerobot_dagger.recorder import DaggerRecorder
 from lerobot_dagger.rollout import RolloutSpec, iter_episodes
@@ -71,13 +72,16 @@ def collect_round(
     checkpoint: str | None,
     repo_id: str = "local/dagger",
     live=None,
+    gate: str | None = None,
 ) -> dict:
     """Roll out `seeds` under `strategy` and append them to the dataset as round `round_index`.
 
     Creates the dataset if needed; an existing one must have the same features / fps / robot type
     (`DatasetMismatchError` before anything is written). Seeds whose episode of this round is already recorded are
     skipped. Returns the round's counts (`round_counts`). `live` (a `rerun_logging.LiveView`) shows the frames as
-    they are recorded (streamed step by step with one env process, per finished episode with more).
+    they are recorded (streamed step by step with one env process, per finished episode with more). `gate` is the
+    round's gate folder for gated strategies; its content hash and the strategy's counters go to each episode's
+    `extra` (`gate_path`, `gate_hash`, `gate_stats`).
     """
     dataset_root = Path(dataset_root)
     scene.validate()
@@ -88,9 +92,11 @@ def collect_round(
     todo = [s for s in seeds if s not in done]
     spec = RolloutSpec(scene=scene.copy(), strategy=strategy, round_index=round_index, expert=collection.expert,
                        checkpoint=checkpoint, features=recorder.features,
-                       post_success_steps=collection.post_success_steps)
+                       post_success_steps=collection.post_success_steps, gate=None if gate is None else str(gate))
     ckpt_hash = checkpoint_hash(checkpoint) if checkpoint else None
-    params = make_strategy(strategy, round_index).episode_params()
+    bundle = None if gate is None else GateBundle.load(gate, strategy.type)
+    gate_extra = {} if gate is None else {"gate_path": str(gate), "gate_hash": bundle_hash(gate)}
+    params = make_strategy(strategy, round_index, bundle).episode_params()
     live_meta = {"round": round_index, "strategy": strategy.type, "params": params, "task": scene.instruction}
     stream = live is not None and collection.num_envs == 1
 
@@ -115,6 +121,7 @@ def collect_round(
             recorder.save_episode(EpisodeMeta(
                 round=round_index, strategy=strategy.type, strategy_params=params, checkpoint_path=checkpoint,
                 checkpoint_hash=ckpt_hash, seed=result.seed, success=result.success,
-                extra={"unstable": True} if result.unstable else {},
+                extra={**({"unstable": True} if result.unstable else {}), **gate_extra,
+                       **({"gate_stats": result.strategy_stats} if result.strategy_stats else {})},
             ))
     return round_counts(read_episode_table(dataset_root), round_index)

@@ -1,5 +1,6 @@
 """`lerobot-dagger info DATASET [--json] [--episodes]`: the per-round table of a dataset (episodes, frames, expert
-labels, interventions, success), read through `provenance` only, so it starts fast."""
+labels, interventions, context switches, the fraction of steps a learned gate gave the expert, success), read
+through `provenance` only, so it starts fast."""
 
 from __future__ import annotations
 
@@ -51,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
         print("(no episodes)")
     else:
         show = rounds.copy()
-        show["success_rate"] = show["success_rate"].map(lambda v: "-" if pd.isna(v) else f"{v:.2f}")
+        for col in ("success_rate", "gated_fraction"):
+            show[col] = show[col].map(lambda v: "-" if pd.isna(v) else f"{v:.2f}")
         print(show.to_string(index=False))
     if args.episodes:
         print(table.drop(columns=["extra", "recorded_at"]).to_string(index=False))

@@ -11,10 +11,12 @@ Layout of `output_dir`::
 
     config.json            the resolved config (`--config_path` accepts it)
     dataset/               LeRobotDataset v3 (+ meta/dagger_episodes.parquet, the per-episode table)
-    train/round_XX/        LeRobot training run of round XX (checkpoints/last/pretrained_model)
+    train/round_XX/        LeRobot training run of round XX (checkpoints/last/pretrained_model); gated strategies
+                           add gate/ (the gate fit on rounds 0..XX, used to collect round XX+1) and, with an
+                           ensemble doubt, members/member_KK/ (the ensemble's other policies)
     metrics.jsonl          one JSON object per completed round
     success_vs_labels.png  success (Wilson 95%) vs cumulative expert labels, redrawn after every round
-    progress.json          completed rounds and their checkpoints (what `--resume=true` continues from)
+    progress.json          completed rounds, their checkpoints and gates (what `--resume=true` continues from)
 
 Seeds: collection episodes follow `collection.collection_seed(seed, r, i)`, evaluation `evaluate.eval_seeds(seed, n)`,
 disjoint from every collection seed.
@@ -43,10 +45,12 @@ from lerobot_dagger.config import (
 )
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.evaluate import evaluate
+from lerobot_dagger.gate_training import fit_round_gate, gate_metrics
+from lerobot_dagger.gating.bundle import GateBundle
 from lerobot_dagger.plots import plot_runs
 from lerobot_dagger.provenance import atomic_write_bytes
 from lerobot_dagger.rerun_logging import LiveView
-from lerobot_dagger.strategies import BCConfig, DAggerConfig, StrategyConfig
+from lerobot_dagger.strategies import BCConfig, DAggerConfig, GatedConfig, StrategyConfig
 from lerobot_dagger.training import train_policy
 
 logger = logging.getLogger(__name__)
@@ -127,15 +131,20 @@ def _completed_metrics(metrics_path: Path, progress: dict) -> int:
     return max((r["cumulative_expert_labels"] for r in rows), default=0)
 
 
-def _run_round(cfg: RunConfig, out: Path, r: int, checkpoint: str | None, live) -> tuple[dict, str]:
-    """Collect, train and evaluate round `r`; returns (the round's metrics without labels so far, checkpoint)."""
+def _run_round(cfg: RunConfig, out: Path, r: int, checkpoint: str | None, gate: str | None, live):
+    """Collect, train and evaluate round `r` (and fit a gated strategy's next gate); returns (the round's metrics
+    without labels so far, checkpoint, gate folder or None)."""
     strategy = cfg.demos if r == 0 else cfg.strategy
     n = cfg.initial_demos if r == 0 else cfg.episodes_per_round
+    gated = isinstance(cfg.strategy, GatedConfig)
+    t_collect = time.perf_counter()
     counts = collect_round(
         out / "dataset", scene=cfg.scene, collection=cfg.collection, strategy=strategy, round_index=r,
         seeds=[collection_seed(cfg.seed, r, i) for i in range(n)],
         checkpoint=checkpoint if strategy.needs_policy else None, repo_id=f"local/{out.name}", live=live,
+        gate=gate if r > 0 and gated else None,
     )
+    collect_seconds = time.perf_counter() - t_collect
     train_dir = out / "train" / f"round_{r:02d}"
     if train_dir.exists():  # a kill during training: retrain the round from its start (deterministic)
         shutil.rmtree(train_dir)
@@ -147,13 +156,25 @@ def _run_round(cfg: RunConfig, out: Path, r: int, checkpoint: str | None, live) 
     )
     train_seconds = time.perf_counter() - t0
     checkpoint = str(result.checkpoint_dir)
+    gate_row = gate_metrics(out / "dataset", r, gate) if r > 0 and gated else {}
+    new_gate = None
+    if gated:
+        t1 = time.perf_counter()
+        new_gate = str(fit_round_gate(
+            cfg.strategy, dataset_root=out / "dataset", checkpoint=checkpoint, train_dir=train_dir,
+            policy=cfg.policy, settings=cfg.train, rounds=list(range(r + 1)), repo_id=f"local/{out.name}",
+            seed=cfg.seed, previous_gate=gate,
+        ))
+        gate_row |= {"gate_fit_seconds": round(time.perf_counter() - t1, 2),
+                     "gate_next": GateBundle.load(new_gate).thresholds, "gate_fit": GateBundle.load(new_gate).metrics}
     ev = evaluate(checkpoint, cfg.scene, cfg.eval, seed=cfg.seed)
     row = {
         "run": out.name, "strategy": cfg.strategy.type, "round": r, "round_strategy": strategy.type, **ev.as_dict(),
-        **counts, "train_steps": result.steps, "train_seconds": round(train_seconds, 2),
-        "train_loss": result.final_loss, "checkpoint": checkpoint,
+        **counts, "collect_seconds": round(collect_seconds, 2), "train_steps": result.steps,
+        "train_seconds": round(train_seconds, 2),
+        "train_loss": result.final_loss, "checkpoint": checkpoint, **gate_row,
     }
-    return row, checkpoint
+    return row, checkpoint, new_gate
 
 
 def run(cfg: RunConfig) -> Path:
@@ -170,18 +191,21 @@ def run(cfg: RunConfig) -> Path:
     live = None
     if cfg.collection.viz:
         live = LiveView(f"lerobot_dagger/{cfg.scene.task}", save_path=out / "live.rrd", spawn=True)
-    checkpoint = None
+    checkpoint = gate = None
+    gates = progress.setdefault("gates", {})
     for r in range(cfg.rounds + 1):
         if r in progress["completed_rounds"]:
-            checkpoint = progress["checkpoints"][str(r)]
+            checkpoint, gate = progress["checkpoints"][str(r)], gates.get(str(r))
             continue
-        row, checkpoint = _run_round(cfg, out, r, checkpoint, live)
+        row, checkpoint, gate = _run_round(cfg, out, r, checkpoint, gate, live)
         cumulative_labels += row["expert_labels"]
         row = {**row, "cumulative_expert_labels": cumulative_labels}
         with metrics_path.open("a") as f:
             f.write(json.dumps(row) + "\n")
         progress["completed_rounds"].append(r)
         progress["checkpoints"][str(r)] = checkpoint
+        if gate is not None:
+            gates[str(r)] = gate
         _write_progress(out, progress)
         plot_runs([metrics_path], out / "success_vs_labels.png")
         logger.info("round %d: success %.2f [%.2f, %.2f], %d cumulative labels", r, row["success_rate"],

@@ -5,10 +5,12 @@
 `expert_time_steps` and `interventions` (see the loop for the full list). Rates are fractions in [0, 1];
 label / step counts are frames.
 
-The figure (PNG, 3 panels side by side):
+The figure (PNG, 4 panels side by side):
 1. success rate with its confidence interval (shaded) vs cumulative expert labels, one line per run/strategy;
-2. expert time (frames the expert was in control) per round;
-3. interventions (expert / human takeovers) per round.
+2. success rate vs cumulative context switches (the operator's burden the gated strategies cut);
+3. expert time (frames the expert was in control) per round;
+4. interventions (expert / human takeovers) per round; for gated strategies, the fraction of steps their learned
+   gate gave the expert is written above each bar.
 
 `plot_runs(metrics_paths, out_png)` is the library call (the loop calls it after each round);
 `lerobot-dagger plot RUN_DIR [RUN_DIR ...] [--out plot.png]` reads `RUN_DIR/metrics.jsonl` for each.
@@ -96,7 +98,7 @@ def plot_runs(metrics_paths: Sequence[Path | str], out_png: Path | str, *, title
         for group in by_strategy.values():
             series.append((_series_label(group, p if p.is_file() else p / METRICS_FILE), group))
 
-    fig, (ax_s, ax_t, ax_i) = plt.subplots(1, 3, figsize=(16, 4.8), constrained_layout=True)
+    fig, (ax_s, ax_c, ax_t, ax_i) = plt.subplots(1, 4, figsize=(21, 4.8), constrained_layout=True)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     n = len(series)
     width = 0.8 / max(n, 1)
@@ -109,17 +111,25 @@ def plot_runs(metrics_paths: Sequence[Path | str], out_png: Path | str, *, title
         ax_s.plot(x, y, "o-", color=c, label=label)
         if not all(math.isnan(v) for v in lo + hi):
             ax_s.fill_between(x, lo, hi, color=c, alpha=0.18, linewidth=0)
+        switches = [float(r.get("context_switches", 0)) for r in rows]
+        ax_c.plot([sum(switches[: i + 1]) for i in range(len(rows))], y, "o-", color=c, label=label)
         rounds = [int(r["round"]) for r in rows]
         offs = [rd + (k - (n - 1) / 2) * width for rd in rounds]
         ax_t.bar(offs, [float(r.get("expert_time_steps", 0)) for r in rows], width=width, color=c, label=label)
-        ax_i.bar(offs, [float(r.get("interventions", 0)) for r in rows], width=width, color=c, label=label)
+        heights = [float(r.get("interventions", 0)) for r in rows]
+        ax_i.bar(offs, heights, width=width, color=c, label=label)
+        for off, h, r in zip(offs, heights, rows, strict=True):
+            if "gate_fraction_gated" in r:
+                ax_i.annotate(f"{r['gate_fraction_gated']:.0%}", (off, h), ha="center", va="bottom", fontsize=7)
     ax_s.set(xlabel="cumulative expert labels (frames)", ylabel="success rate", ylim=(-0.02, 1.02),
              title="Success vs expert labels (shaded: CI)")
+    ax_c.set(xlabel="cumulative context switches", ylabel="success rate", ylim=(-0.02, 1.02),
+             title="Success vs context switches")
     ax_t.set(xlabel="round", ylabel="expert time (frames)", title="Expert time per round")
-    ax_i.set(xlabel="round", ylabel="interventions", title="Interventions per round")
+    ax_i.set(xlabel="round", ylabel="interventions", title="Interventions per round (% steps gated)")
     for ax in (ax_t, ax_i):
         ax.xaxis.get_major_locator().set_params(integer=True)
-    for ax in (ax_s, ax_t, ax_i):
+    for ax in (ax_s, ax_c, ax_t, ax_i):
         ax.grid(alpha=0.3)
     ax_s.legend(fontsize="small", loc="best")
     fig.suptitle(title or "DAgger runs")

@@ -49,16 +49,27 @@ class PolicyRunner:
         self.policy.reset()
         self._queue.clear()
 
+    def _tensors(self, frames: dict[str, np.ndarray]) -> dict:
+        """Batched frames (key → (B, ...) numpy) → the policy's input tensors (images to (B, 3, H, W) in [0, 1])."""
+        torch = self._torch
+        batch = {}
+        for key in self.input_keys:
+            value = frames[key]
+            tensor = torch.from_numpy(np.ascontiguousarray(value))
+            if value.dtype == np.uint8:  # (B, H, W, 3) uint8 → (B, 3, H, W) float in [0, 1], as LeRobot's env path
+                tensor = tensor.permute(0, 3, 1, 2).float() / 255.0
+            batch[key] = tensor
+        return batch
+
+    def frames(self, obs: dict) -> dict[str, np.ndarray]:
+        """One env observation as a batch of one frame (the policy's input keys → (1, ...) arrays)."""
+        frame = schema.observation_to_frame(obs, {k: {} for k in self.input_keys})
+        return {k: v[None] for k, v in frame.items()}
+
     def act(self, obs: dict) -> np.ndarray:
         """(14,) float32 action for one env observation (gym-aloha keys)."""
         torch = self._torch
-        batch = {}
-        frame = schema.observation_to_frame(obs, {k: {} for k in self.input_keys})
-        for key, value in frame.items():
-            tensor = torch.from_numpy(value)
-            if value.dtype == np.uint8:  # (H, W, 3) uint8 → (3, H, W) float in [0, 1], as LeRobot's env path
-                tensor = tensor.permute(2, 0, 1).float() / 255.0
-            batch[key] = tensor.unsqueeze(0)
+        batch = self._tensors(self.frames(obs))
         with torch.inference_mode():
             if not self.relative_chunks:
                 action = self.postprocessor(self.policy.select_action(self.preprocessor(batch)))
@@ -69,3 +80,18 @@ class PolicyRunner:
                 ]
                 self._queue.extend(self.postprocessor(chunk).squeeze(0).cpu().numpy().astype(np.float32))
             return self._queue.popleft()
+
+    def first_actions(self, frames: dict[str, np.ndarray], *, stochastic: bool = False) -> np.ndarray:
+        """(B, 14) float64: the first action of a fresh chunk at each of a batch of frames (the queue untouched).
+
+        `stochastic`: one stochastic pass per row (`lerobot_compat.sampling.stochastic_chunk`: ACT's dropout
+        active, diffusion's sampling) instead of the deterministic prediction.
+        """
+        from lerobot_dagger.lerobot_compat.sampling import stochastic_chunk
+
+        torch = self._torch
+        with torch.inference_mode():
+            batch = self.preprocessor(self._tensors(frames))
+            chunk = stochastic_chunk(self.policy, batch) if stochastic else self.policy.predict_action_chunk(batch)
+            first = self.postprocessor(chunk[:, :1])
+        return first[:, 0].cpu().numpy().astype(np.float64)

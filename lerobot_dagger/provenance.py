@@ -371,15 +371,27 @@ ROUND_COLUMNS = [
     "interventions",
     "intervention_steps",
     "expert_steps",
+    "context_switches",
+    "gated_fraction",
     "successes",
     "success_rate",
     "strategies",
 ]
 
 
+def _gated_fraction(extras: pd.Series) -> float:
+    """Steps a learned gate gave the expert / steps, over a round's episodes with gate counters (NaN: none)."""
+    stats = [json.loads(e or "{}").get("gate_stats") for e in extras]
+    stats = [s for s in stats if s]
+    steps = sum(s.get("steps", 0) for s in stats)
+    return sum(s.get("steps_gated", 0) for s in stats) / steps if steps else float("nan")
+
+
 def round_table(root_or_table: str | Path | pd.DataFrame) -> pd.DataFrame:
     """Per-round summary (`ROUND_COLUMNS`): episodes, frames, expert_labels, interventions, intervention_steps,
-    expert_steps, successes, success_rate (over episodes with known success; NaN if none), strategies."""
+    expert_steps, context_switches, gated_fraction (steps a gated strategy's learned gate gave the expert, NaN for
+    strategies without one), successes, success_rate (over episodes with known success; NaN if none),
+    strategies."""
     t = _table(root_or_table)
     out = []
     for rnd, g in t.groupby("dagger_round", sort=True):
@@ -393,6 +405,8 @@ def round_table(root_or_table: str | Path | pd.DataFrame) -> pd.DataFrame:
                 "interventions": int(g["n_interventions"].sum()),
                 "intervention_steps": int(g["n_intervention_steps"].sum()),
                 "expert_steps": int(g["expert_steps"].sum()),
+                "context_switches": int(g["n_context_switches"].sum()),
+                "gated_fraction": _gated_fraction(g["extra"]),
                 "successes": int(known.sum()),
                 "success_rate": float(known.mean()) if len(known) else float("nan"),
                 "strategies": ",".join(sorted(set(g["strategy"].dropna()))),

@@ -32,8 +32,11 @@ import numpy as np
 from lerobot_dagger import schema
 from lerobot_dagger.config import ExpertSettings, SceneSettings
 from lerobot_dagger.errors import ConfigError, SimulationUnstableError
+from lerobot_dagger.gating.bundle import GateBundle
+from lerobot_dagger.gating.doubt import DoubtEstimator
+from lerobot_dagger.gating.frames import features_of
 from lerobot_dagger.policy_runner import PolicyRunner
-from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, make_strategy
+from lerobot_dagger.strategies.base import Decision, StepSignals, Strategy, StrategyConfig, make_strategy
 
 logger = logging.getLogger(__name__)
 
@@ -52,6 +55,8 @@ class EpisodeResult:
     #: The simulation diverged (e.g. a learner commanded violent jumps): the episode ended at that step (a failure
     #: unless it had already succeeded, during post-success steps).
     unstable: bool = False
+    #: The strategy's own counters of the episode (`Strategy.episode_stats`).
+    strategy_stats: dict = field(default_factory=dict)
 
 
 def _frame(obs: dict, features: dict, decision: Decision, label, executed, proposal) -> dict:
@@ -81,6 +86,7 @@ def run_episode(
     features: dict[str, dict] | None = None,
     on_frame=None,
     post_success_steps: int = 0,
+    doubt: DoubtEstimator | None = None,
 ) -> EpisodeResult:
     """Roll out one episode from `env.reset(seed=seed)`.
 
@@ -94,12 +100,15 @@ def run_episode(
         features: recorder features; when given, each step's frame is kept in `EpisodeResult.frames`.
         on_frame: optional callback `(frame, step)` (live view), called with each recorded frame.
         post_success_steps: steps to go on after the first success (see `CollectionSettings.post_success_steps`).
+        doubt: the learner's doubt estimator, for strategies whose `StepSignals` carry doubt.
     """
     rng = np.random.default_rng(seed)
     obs, info = env.reset(seed=seed)
     if strategy is not None:
         strategy.reset(rng)
         expert.reset(seed=int(rng.integers(2**63)))  # the operator's noise depends only on this episode's seed
+    if doubt is not None:
+        doubt.reset(int(rng.integers(2**63)))
     if policy is not None:
         policy.reset()
     uses_policy = policy is not None and (strategy is None or strategy.config.needs_policy)
@@ -113,7 +122,7 @@ def run_episode(
             label, decision = None, _AUTONOMOUS
         else:
             label = expert.act(sim.get_state())
-            decision = strategy.decide(proposal, label)
+            decision = strategy.decide(proposal, label, _signals(strategy, obs, policy, doubt))
         executed = proposal if strategy is None else strategy.execute(decision, proposal, label)
         if uses_policy and expert_in_control is not None and decision.expert_acts != expert_in_control:
             policy.reset()  # handover: the queued chunk was planned for a different situation
@@ -130,7 +139,7 @@ def run_episode(
             # valid); the episode ends there, not the round (a success reached before the post-success steps stays).
             logger.warning("episode seed %d ended early: %s", seed, err)
             return EpisodeResult(seed=seed, success=success_step is not None, length=t + 1, frames=frames,
-                                 max_reward_stage=stage, unstable=True)
+                                 max_reward_stage=stage, unstable=True, strategy_stats=_stats(strategy))
         t += 1
         stage = max(stage, int(info["reward_stage"]))
         if success_step is None and info["is_success"]:
@@ -138,7 +147,22 @@ def run_episode(
         # The env terminates on success (`_terminated`); past the first success only the post-success budget counts.
         if truncated or (success_step is not None and t - success_step >= post_success_steps):
             break
-    return EpisodeResult(seed=seed, success=success_step is not None, length=t, frames=frames, max_reward_stage=stage)
+    return EpisodeResult(seed=seed, success=success_step is not None, length=t, frames=frames, max_reward_stage=stage,
+                         strategy_stats=_stats(strategy))
+
+
+def _stats(strategy: Strategy | None) -> dict:
+    return {} if strategy is None else strategy.episode_stats()
+
+
+def _signals(strategy: Strategy, obs: dict, policy: PolicyRunner | None, doubt: DoubtEstimator | None):
+    """The step's `StepSignals` for a gated strategy (None for the others)."""
+    if not strategy.config.needs_signals:
+        return None
+    keys = strategy.gate.feature_keys
+    features = features_of(schema.observation_to_frame(obs, {k: {} for k in keys}), keys)
+    value = float(doubt.doubt(policy.frames(obs))[0]) if doubt is not None else float("nan")
+    return StepSignals(features=features, doubt=value)
 
 
 @dataclass(frozen=True)
@@ -155,6 +179,8 @@ class RolloutSpec:
     #: Control steps recorded past the first success (`CollectionSettings.post_success_steps`); evaluation
     #: (no strategy) always stops at the first success.
     post_success_steps: int = 0
+    #: The round's gate folder (`gating.bundle`) for gated strategies.
+    gate: str | None = None
 
 
 class _Worker:
@@ -163,13 +189,19 @@ class _Worker:
     def __init__(self, spec: RolloutSpec):
         self.spec = spec
         self.env = spec.scene.make_env()
-        self.strategy = make_strategy(spec.strategy, spec.round_index) if spec.strategy is not None else None
+        gate = GateBundle.load(spec.gate, spec.strategy.type) if spec.gate is not None else None
+        self.strategy = make_strategy(spec.strategy, spec.round_index, gate) if spec.strategy is not None else None
         self.expert = spec.expert.make(spec.scene.task) if spec.strategy is not None else None
         needs_policy = spec.strategy is None or spec.strategy.needs_policy
         if needs_policy and spec.checkpoint is None:
             raise ConfigError(f"strategy {getattr(spec.strategy, 'type', 'eval')!r} needs a policy checkpoint, got "
                 f"None")
         self.policy = PolicyRunner(spec.checkpoint, spec.device) if needs_policy else None
+        self.doubt = None
+        doubt_settings = getattr(spec.strategy, "doubt_settings", None)
+        if doubt_settings is not None:
+            members = [PolicyRunner(m, spec.device) for m in gate.members]
+            self.doubt = DoubtEstimator(doubt_settings, self.policy, members)
 
     def run(self, seed: int, on_frame=None) -> EpisodeResult:
         post = self.spec.post_success_steps if self.strategy is not None else 0
@@ -182,6 +214,7 @@ class _Worker:
             features=self.spec.features,
             on_frame=on_frame,
             post_success_steps=post,
+            doubt=self.doubt,
         )
 
 
@@ -208,6 +241,8 @@ def iter_episodes(spec: RolloutSpec, seeds: Sequence[int], num_envs: int = 1, on
     seeds = [int(s) for s in seeds]
     if num_envs < 1:
         raise ConfigError(f"num_envs must be >= 1, got {num_envs}")
+    if spec.strategy is not None and not spec.strategy.episodes_independent:
+        num_envs = 1  # each episode depends on the earlier ones (online refits): one process, seed order
     if num_envs == 1 or len(seeds) <= 1:
         worker = _Worker(spec)
         for seed in seeds:

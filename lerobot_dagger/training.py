@@ -157,6 +157,7 @@ def train_policy(
     rounds: list[int] | None = None,
     init_from: str | Path | None = None,
     seed: int = 0,
+    episode_weights: dict[int, float] | None = None,
 ) -> TrainResult:
     """Train `policy` on a local LeRobot dataset with LeRobot's own trainer and an intervention-aware view.
 
@@ -174,6 +175,8 @@ def train_policy(
             (LeRobot's behaviour for a non-resume run); the optimizer starts fresh. Its policy type must equal
             `policy.type`, its architecture must match `policy` and its `relative_actions` setting `settings`'.
         seed: seeds LeRobot's `set_seed` (weights init, dropout, VAE noise) and the sampler order.
+        episode_weights: episode index → sampling-weight multiplier (e.g. bootstrap counts for an ensemble
+            member; episodes not named get 0); None = every episode 1.
 
     Returns:
         `TrainResult` with the final `pretrained_model` folder, steps, seconds and the training loss.
@@ -225,7 +228,7 @@ def train_policy(
         output_dir,
     )
     t0 = time.perf_counter()
-    with plain_argv(), _hooks(settings) as state:
+    with plain_argv(), _hooks(settings, episode_weights) as state:
         lt.train(cfg)
     seconds = time.perf_counter() - t0
 
@@ -292,7 +295,7 @@ def _prepared_policy(policy: PreTrainedConfig, settings: TrainSettings, init_fro
     return policy
 
 
-def _hooks(settings: TrainSettings):
+def _hooks(settings: TrainSettings, episode_weights: dict[int, float] | None = None):
     """The trainer hooks of one training: the view, its weighted sampler and (optionally) the relative steps."""
     view_config = settings.view
 
@@ -301,6 +304,8 @@ def _hooks(settings: TrainSettings):
 
     def make_sampler(view: TrainingView, drop_first: int, drop_last: int, seed: int) -> WeightedFrameSampler:
         weights = view.frame_weights(drop_first, drop_last)
+        if episode_weights is not None:
+            weights = weights * np.array([episode_weights.get(int(e), 0.0) for e in view.episode_index])
         sampler = WeightedFrameSampler(weights, seed=seed)
         logger.info(
             "lerobot-dagger view: mode=%s, %d of %d frames sampled (weights min %.3g max %.3g)",

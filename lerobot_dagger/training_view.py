@@ -229,6 +229,8 @@ class TrainingView(torch.utils.data.Dataset):
         seg = np.cumsum(brk) - 1
         if len(np.unique(episode[starts])) != len(starts):
             raise DatasetMismatchError("An episode's frames are split across non-adjacent rows")
+        #: (N,) episode index of each row
+        self.episode_index = episode
         self.ep_start = starts[seg].astype(np.int64)
         self.ep_end = ends[seg].astype(np.int64)
 

@@ -193,3 +193,77 @@ def test_insertion_preset_runs_end_to_end_at_tiny_size(tmp_path):
     assert round_table(table)["episodes"].tolist() == [1, 1]
     assert table["task"].unique().tolist() == ["Insert the peg into the socket"]
     assert [json.loads(line)["round"] for line in (out / "metrics.jsonl").read_text().splitlines()] == [0, 1]
+
+
+def _gated(name: str):
+    from lerobot_dagger.gating.doubt import DoubtSettings
+    from lerobot_dagger.gating.networks import GateNetSettings
+    from lerobot_dagger.strategies import (
+        EnsembleDAggerConfig,
+        LazyDAggerConfig,
+        SafeDAggerConfig,
+        ThriftyDAggerConfig,
+    )
+
+    net = GateNetSettings(steps=20, hidden=[8])
+    return {
+        "ensemble_dagger": lambda: EnsembleDAggerConfig(gate_net=net, doubt=DoubtSettings("ensemble", members=2)),
+        "safe_dagger": lambda: SafeDAggerConfig(gate_net=net),
+        "lazy_dagger": lambda: LazyDAggerConfig(gate_net=net),
+        "thrifty_dagger": lambda: ThriftyDAggerConfig(gate_net=net, doubt=DoubtSettings(passes=3), alpha=0.2),
+    }[name]()
+
+
+def _run_killed_after_round_0(cfg, tmp_path) -> None:
+    """Run `cfg` in a subprocess, SIGKILL it as soon as round 0 is saved, then resume it to the end."""
+    cfg_path = tmp_path / "cfg.json"
+    save_config(cfg, cfg_path)
+    cmd = [sys.executable, "-m", "lerobot_dagger.cli", "run", f"--config_path={cfg_path}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and proc.poll() is None and read_progress(cfg.output_dir)["completed_rounds"] != [
+            0
+        ]:
+            time.sleep(0.1)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    resumed = subprocess.run(cmd + ["--resume=true"], capture_output=True, text=True, timeout=400)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+
+
+# SIGKILL for the two with state beyond a classifier (ensemble members; thrifty's online refits, collected in order);
+# safe_dagger and lazy_dagger share the classifier gate and its save / reload path, run in-process.
+@pytest.mark.parametrize(("name", "kill"), [
+    ("ensemble_dagger", True), ("thrifty_dagger", True), ("safe_dagger", False), ("lazy_dagger", False),
+])
+def test_gated_strategy_runs_end_to_end(tmp_path, name, kill):
+    """Round 1 is collected under the gate fit after round 0 (its hash recorded with every episode, also after a
+    SIGKILL and `--resume=true`), round 1's gate is fit, and the metrics report the gate's numbers."""
+    from lerobot_dagger.gating.bundle import GateBundle, bundle_hash
+
+    out = tmp_path / name
+    cfg = tiny_run_config(out, strategy=_gated(name), eval_episodes=1)
+    if kill:
+        _run_killed_after_round_0(cfg, tmp_path)
+    else:
+        run(cfg)
+    progress = read_progress(out)
+    assert progress["completed_rounds"] == [0, 1] and set(progress["gates"]) == {"0", "1"}
+    gate0 = GateBundle.load(progress["gates"]["0"], name)
+    table = read_episode_table(out / "dataset")
+    extras = [json.loads(e) for e in table[table.dagger_round == 1]["extra"]]
+    assert len(extras) == 2 and {e["gate_hash"] for e in extras} == {bundle_hash(progress["gates"]["0"])}
+    assert all(e["gate_stats"]["steps"] > 0 for e in extras)
+    if name == "ensemble_dagger":
+        assert len(gate0.members) == 1 and Path(gate0.members[0], "model.safetensors").is_file()
+    row = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()][1]
+    assert row["gate_steps"] == sum(e["gate_stats"]["steps"] for e in extras)
+    assert 0 <= row["gate_fraction_gated"] <= 1 and "gate_auroc" in row and row["gate_next"]
+    frames = data_frames(out / "dataset")
+    round1 = frames[frames[schema.DAGGER_ROUND] == 1]
+    assert np.isfinite(round1[schema.GATE_SCORE].to_numpy(np.float64)).all()

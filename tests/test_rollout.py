@@ -38,7 +38,7 @@ def test_handover_resets_the_learner_queue(checkpoint):
         def reset(self, rng):
             self.t = 0
 
-        def decide(self, policy_action, expert_action):
+        def decide(self, policy_action, expert_action, signals=None):
             self.t += 1
             expert = (self.t - 1) // 4 % 2 == 1
             return Decision(

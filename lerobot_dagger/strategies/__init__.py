@@ -1,17 +1,35 @@
 """The DAgger family: one registry of strategies (`--strategy.type=<name>`), one module each."""
 
-from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, make_strategy, register_strategy
+from lerobot_dagger.strategies.base import (
+    Decision,
+    StepSignals,
+    Strategy,
+    StrategyConfig,
+    make_strategy,
+    register_strategy,
+)
 from lerobot_dagger.strategies.bc import BCConfig
 from lerobot_dagger.strategies.dagger import DAggerConfig
+from lerobot_dagger.strategies.ensemble_dagger import EnsembleDAggerConfig
+from lerobot_dagger.strategies.gated import GatedConfig
 from lerobot_dagger.strategies.hg_dagger import HGDAggerConfig
+from lerobot_dagger.strategies.lazy_dagger import LazyDAggerConfig
+from lerobot_dagger.strategies.safe_dagger import SafeDAggerConfig
+from lerobot_dagger.strategies.thrifty_dagger import ThriftyDAggerConfig
 
 __all__ = [
     "BCConfig",
     "DAggerConfig",
     "Decision",
+    "EnsembleDAggerConfig",
+    "GatedConfig",
     "HGDAggerConfig",
+    "LazyDAggerConfig",
+    "SafeDAggerConfig",
+    "StepSignals",
     "Strategy",
     "StrategyConfig",
+    "ThriftyDAggerConfig",
     "make_strategy",
     "register_strategy",
 ]

@@ -59,6 +59,17 @@ class StrategyConfig(draccus.ChoiceRegistry, abc.ABC):
         """Whether rollouts need a learner (False only for pure expert demonstrations)."""
         return True
 
+    @property
+    def needs_signals(self) -> bool:
+        """Whether `decide` reads `StepSignals` (strategies with a learned gate)."""
+        return False
+
+    @property
+    def episodes_independent(self) -> bool:
+        """False when an episode depends on the earlier ones of its round (online threshold refits): such rounds
+        are collected in one process, in seed order."""
+        return True
+
     def params(self) -> dict:
         """The strategy's parameters as plain values, stored with every episode."""
         return {"type": self.type, **dataclasses.asdict(self)}
@@ -67,21 +78,41 @@ class StrategyConfig(draccus.ChoiceRegistry, abc.ABC):
         """Raise `ConfigError` naming any invalid field."""
 
 
-class Strategy(abc.ABC):
-    """A strategy instance for one round. `reset` starts an episode; `decide` is called once per step."""
+@dataclass(frozen=True)
+class StepSignals:
+    """What a gated strategy reads besides the two actions (computed by the rollout only when it asks).
 
-    def __init__(self, config: StrategyConfig, round_index: int):
+    Attributes:
+        features: (F,) float32 gate input, the observation's `GateBundle.feature_keys` concatenated.
+        doubt: the learner's doubt at this state (`gating.doubt`), NaN when the strategy uses none.
+    """
+
+    features: np.ndarray
+    doubt: float = float("nan")
+
+
+class Strategy(abc.ABC):
+    """A strategy instance for one round. `reset` starts an episode; `decide` is called once per step.
+
+    `gate` is the round's `gating.bundle.GateBundle` for strategies with a learned gate (None for the others).
+    """
+
+    def __init__(self, config: StrategyConfig, round_index: int, gate=None):
         config.validate()
         self.config = config
         self.round_index = round_index
+        self.gate = gate
 
     @abc.abstractmethod
     def reset(self, rng: np.random.Generator) -> None:
         """Start an episode; all randomness of the episode comes from `rng`."""
 
     @abc.abstractmethod
-    def decide(self, policy_action: np.ndarray | None, expert_action: np.ndarray) -> Decision:
-        """Decide the current step from the learner's proposal (None without a learner) and the expert label."""
+    def decide(
+        self, policy_action: np.ndarray | None, expert_action: np.ndarray, signals: StepSignals | None = None
+    ) -> Decision:
+        """Decide the current step from the learner's proposal (None without a learner), the expert label and, for
+        gated strategies, the step's `signals`."""
 
     def execute(self, decision: Decision, policy_action: np.ndarray | None, expert_action: np.ndarray) -> np.ndarray:
         """The action sent to the env for `decision`: the expert's if it acts, else the learner's proposal."""
@@ -90,6 +121,10 @@ class Strategy(abc.ABC):
     def episode_params(self) -> dict:
         """Parameters in force for this round (e.g. the scheduled β), stored with each episode."""
         return self.config.params()
+
+    def episode_stats(self) -> dict:
+        """The strategy's own per-episode counters (stored in the episode table's `extra`), read after an episode."""
+        return {}
 
 
 _IMPLEMENTATIONS: dict[type[StrategyConfig], type[Strategy]] = {}
@@ -107,14 +142,15 @@ def register_strategy(config_cls: type[StrategyConfig]):
     return wrap
 
 
-def make_strategy(config: StrategyConfig, round_index: int) -> Strategy:
-    """The strategy of `config` for round `round_index` (1-based for corrective rounds, 0 for demos)."""
+def make_strategy(config: StrategyConfig, round_index: int, gate=None) -> Strategy:
+    """The strategy of `config` for round `round_index` (1-based for corrective rounds, 0 for demos), with the
+    round's gate bundle for gated strategies."""
     if type(config) not in _IMPLEMENTATIONS:
         raise ConfigError(
             f"No strategy implementation for {type(config).__name__}; known: "
                 f"{sorted(StrategyConfig.get_known_choices())}"
         )
-    return _IMPLEMENTATIONS[type(config)](config, round_index)
+    return _IMPLEMENTATIONS[type(config)](config, round_index, gate)
 
 
 def action_discrepancy(policy_action: np.ndarray, expert_action: np.ndarray) -> float:

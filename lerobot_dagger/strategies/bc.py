@@ -57,7 +57,7 @@ class BCStrategy(Strategy):
         self._rng = rng
         self._noise = None  # the disturbance of the previous step (None: none yet)
 
-    def decide(self, policy_action, expert_action):
+    def decide(self, policy_action, expert_action, signals=None):
         return _DEMO
 
     def execute(self, decision, policy_action, expert_action):

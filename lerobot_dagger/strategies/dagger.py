@@ -60,15 +60,15 @@ _POLICY = Decision(source=ControlSource.POLICY, labeled=True)
 
 @register_strategy(DAggerConfig)
 class DAggerStrategy(Strategy):
-    def __init__(self, config: DAggerConfig, round_index: int):
-        super().__init__(config, round_index)
+    def __init__(self, config: DAggerConfig, round_index: int, gate=None):
+        super().__init__(config, round_index, gate)
         self.beta = config.beta_at(max(round_index, 1))
         self._rng = None
 
     def reset(self, rng):
         self._rng = rng
 
-    def decide(self, policy_action, expert_action):
+    def decide(self, policy_action, expert_action, signals=None):
         # One draw per step, always, so the random stream does not depend on the outcome of earlier draws.
         return _EXPERT if self._rng.random() < self.beta else _POLICY
 

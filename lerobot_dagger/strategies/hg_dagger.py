@@ -60,7 +60,7 @@ class HGDAggerStrategy(Strategy):
         self._below = 0
         self._takeover_steps = 0
 
-    def decide(self, policy_action, expert_action):
+    def decide(self, policy_action, expert_action, signals=None):
         cfg = self.config
         score = action_discrepancy(policy_action, expert_action)
         if not self.expert_in_control:

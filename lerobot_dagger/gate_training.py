@@ -1,0 +1,111 @@
+"""A round's gate: after the round's policy is trained, fit the gated strategy's gate on the aggregate and save it.
+
+`fit_round_gate` (called by the loop for gated strategies) trains the ensemble's extra members when the doubt
+estimator is an ensemble (LeRobot's trainer, bootstrap resamples of the episodes, one seed each; warm-started from
+the previous round's members like the policy), computes the new policy's proposals and doubts on every frame of
+rounds 0..r (`gating.frames`), lets the strategy fit its thresholds and networks (`GatedConfig.fit_gate`) and
+saves the bundle to `<round's train dir>/gate/`. `gate_metrics` reads a collected round's gate numbers off the
+dataset: steps gated, switches, and the gate score's accuracy / AUROC against the states the learner got wrong.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_dagger import schema
+from lerobot_dagger.config import TrainSettings
+from lerobot_dagger.gating.bundle import GateBundle
+from lerobot_dagger.gating.doubt import DoubtEstimator
+from lerobot_dagger.gating.frames import load_frame_set, read_frames
+from lerobot_dagger.gating.thresholds import accuracy, auroc
+from lerobot_dagger.policy_runner import PolicyRunner
+from lerobot_dagger.provenance import read_episode_table
+from lerobot_dagger.strategies.gated import GatedConfig
+from lerobot_dagger.training import train_policy, training_episodes
+
+logger = logging.getLogger(__name__)
+
+GATE_DIR = "gate"
+
+
+def bootstrap_weights(episodes: list[int], seed: int) -> dict[int, float]:
+    """Episode → count in one bootstrap resample (len(episodes) draws with replacement, from `seed`)."""
+    draws = np.random.default_rng(seed).choice(np.asarray(episodes), size=len(episodes), replace=True)
+    values, counts = np.unique(draws, return_counts=True)
+    return {int(v): float(c) for v, c in zip(values, counts, strict=True)}
+
+
+def train_members(strategy: GatedConfig, *, dataset_root: Path, train_dir: Path, policy, settings: TrainSettings,
+                  rounds: list[int], repo_id: str, seed: int, previous_gate: str | None) -> list[str]:
+    """Checkpoints of the ensemble's members 1..K−1 of this round (member 0 is the round's policy)."""
+    episodes = training_episodes(dataset_root, rounds)
+    previous = GateBundle.load(previous_gate).members if previous_gate and settings.warm_start else []
+    members = []
+    for k in range(1, strategy.doubt_settings.members):
+        member_seed = seed * 1000 + k
+        out = train_dir / "members" / f"member_{k:02d}"
+        result = train_policy(dataset_root, policy=policy, output_dir=out, settings=settings, repo_id=repo_id,
+                              rounds=rounds, init_from=previous[k - 1] if len(previous) >= k else None,
+                              seed=member_seed, episode_weights=bootstrap_weights(episodes, member_seed))
+        members.append(str(result.checkpoint_dir))
+    return members
+
+
+def fit_round_gate(strategy: GatedConfig, *, dataset_root: Path, checkpoint: str, train_dir: Path, policy,
+                   settings: TrainSettings, rounds: list[int], repo_id: str, seed: int,
+                   previous_gate: str | None = None) -> Path:
+    """Fit and save the gate of the policy at `checkpoint` (trained on `rounds`); returns the gate folder."""
+    t0 = time.perf_counter()
+    doubt_settings = strategy.doubt_settings
+    members = []
+    if doubt_settings is not None and doubt_settings.estimator == "ensemble":
+        members = train_members(strategy, dataset_root=dataset_root, train_dir=train_dir, policy=policy,
+                                settings=settings, rounds=rounds, repo_id=repo_id, seed=seed,
+                                previous_gate=previous_gate)
+    t_members = time.perf_counter() - t0
+    runner = PolicyRunner(checkpoint)
+    doubt = None
+    if doubt_settings is not None:
+        doubt = DoubtEstimator(doubt_settings, runner, [PolicyRunner(m) for m in members])
+    frames = load_frame_set(dataset_root, training_episodes(dataset_root, rounds), runner, doubt)
+    bundle = strategy.fit_gate(frames, seed=seed)
+    bundle.members = members
+    bundle.metrics |= {"members_seconds": round(t_members, 2), "fit_seconds": round(time.perf_counter() - t0, 2)}
+    folder = bundle.save(Path(train_dir) / GATE_DIR)
+    logger.info("gate of %s: thresholds %s, fit %s", strategy.type, bundle.thresholds, bundle.metrics)
+    return folder
+
+
+def gate_metrics(dataset_root: Path, round_index: int, gate: str) -> dict:
+    """A collected round's gate numbers (`gate_*` keys of the loop's metrics row).
+
+    `gate` is the bundle the round was collected with. Returns its thresholds, the fraction of steps the gate gave
+    the expert, the switches (to the expert, back, and per trigger where the strategy names them), and on the
+    round's frames, against the states the learner got wrong (‖policy_action − expert_action‖ >
+    `thresholds["discrepancy"]`): the AUROC of `gate_score` and the accuracy of the expert-in-control flag.
+    """
+    bundle = GateBundle.load(gate)
+    table = read_episode_table(dataset_root)
+    rows = table[table["dagger_round"] == round_index]
+    stats: dict[str, float] = {}
+    for extra in rows["extra"]:
+        for key, value in json.loads(extra or "{}").get("gate_stats", {}).items():
+            if key.startswith(("steps", "switches")):
+                stats[key] = stats.get(key, 0) + value
+    frames = read_frames(dataset_root, rows["episode_index"].tolist(),
+                         [schema.POLICY_ACTION, schema.EXPERT_ACTION, schema.GATE_SCORE, schema.INTERVENTION])
+    proposal, expert = (np.stack(frames[k].to_numpy()) for k in (schema.POLICY_ACTION, schema.EXPERT_ACTION))
+    score = np.stack(frames[schema.GATE_SCORE].to_numpy()).reshape(-1)
+    wrong = np.linalg.norm(proposal - expert, axis=1) > bundle.thresholds["discrepancy"]
+    out = {f"gate_{k}": v for k, v in bundle.thresholds.items()}
+    out |= {f"gate_{k}": v for k, v in stats.items()}
+    out["gate_fraction_gated"] = stats.get("steps_gated", 0) / max(stats.get("steps", 0), 1)
+    out["gate_auroc"] = auroc(score, wrong)
+    out["gate_accuracy"] = accuracy(np.stack(frames[schema.INTERVENTION].to_numpy()).reshape(-1), wrong)
+    out["gate_wrong_fraction"] = float(wrong.mean()) if len(wrong) else float("nan")
+    return out

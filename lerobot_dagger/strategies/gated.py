@@ -1,0 +1,106 @@
+"""What the gated strategies share: a gate fit from the aggregate after every round, and the takeover bookkeeping.
+
+A gated strategy (`ensemble_dagger`, `safe_dagger`, `lazy_dagger`, `thrifty_dagger`) decides at each step from a
+learned gate instead of (only) the action discrepancy a human sees. Its config implements `fit_gate(frames, seed)`:
+after round r's policy is trained, the loop (`gate_training`) hands it the aggregate's frames with the new
+policy's proposals (and doubts, `gating.doubt`) and saves the returned `GateBundle` next to the checkpoint; round
+r + 1's strategy instances get it. Every threshold is fit there, from data; each config names its fit's
+parameters. Each bundle also stores `thresholds["discrepancy"]`: the discrepancy above which a state counts as
+one the learner gets wrong, the ground truth of the gate's per-round accuracy / AUROC.
+
+Frames under the expert because the gate fired are interventions (`intervention=True`, `segment=RECOVERY`) and
+labels; the learner's frames keep its own actions (as `hg_dagger`). `gate_score` holds each strategy's gate
+signal (its docstring says which).
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lerobot_dagger.gating.doubt import DoubtSettings
+from lerobot_dagger.gating.networks import GateNetSettings
+from lerobot_dagger.schema import ControlSource, Segment
+from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, require
+
+
+def require_rate(value, name: str, *, closed: bool = False) -> None:
+    ok = isinstance(value, (int, float)) and math.isfinite(value) and 0 < value < 1
+    require(ok, f"strategy.{name}={value!r} is invalid; expected a fraction in (0, 1)")
+
+
+@dataclass
+class GatedConfig(StrategyConfig, abc.ABC):
+    """Base of the gated strategies' configs (not registered itself)."""
+
+    # The gate network and its training (strategies without one ignore it).
+    gate_net: GateNetSettings = field(default_factory=GateNetSettings)
+
+    @property
+    def needs_signals(self) -> bool:
+        return True
+
+    @property
+    def doubt_settings(self) -> DoubtSettings | None:
+        """The doubt estimator the strategy reads (None: it uses no doubt)."""
+        return None
+
+    def validate(self) -> None:
+        self.gate_net.validate()
+        if self.doubt_settings is not None:
+            self.doubt_settings.validate()
+
+    @abc.abstractmethod
+    def fit_gate(self, frames, *, seed: int):
+        """The `GateBundle` of the policy behind `frames` (a `gating.frames.FrameSet`), fit from them."""
+
+
+class GatedStrategy(Strategy):
+    """Runtime base: counts gated steps and switches; subclasses call `expert()` / `learner()` for decisions."""
+
+    def __init__(self, config: GatedConfig, round_index: int, gate=None):
+        super().__init__(config, round_index, gate)
+        require(gate is not None, f"strategy {config.type!r} needs the gate fit after the previous round "
+                                  f"(round {round_index - 1}); none was given")
+        require(gate.strategy == config.type, f"strategy {config.type!r} got a gate fit by {gate.strategy!r}")
+        self.thresholds = dict(gate.thresholds)
+
+    def reset(self, rng):
+        self.rng = rng
+        self.expert_in_control = False
+        self.stats = {"steps": 0, "steps_gated": 0, "switches_to_expert": 0, "switches_back": 0}
+
+    def expert(self, score: float, reason: str | None = None) -> Decision:
+        """The expert acts and labels (the gate fired or holds); `reason` names the trigger on a switch."""
+        self.stats["steps"] += 1
+        self.stats["steps_gated"] += 1
+        if not self.expert_in_control:
+            self.stats["switches_to_expert"] += 1
+            if reason is not None:
+                self.stats[f"switches_to_{reason}"] = self.stats.get(f"switches_to_{reason}", 0) + 1
+        self.expert_in_control = True
+        return Decision(ControlSource.EXPERT, labeled=True, intervention=True, gate_score=score,
+                        segment=Segment.RECOVERY)
+
+    def learner(self, score: float) -> Decision:
+        self.stats["steps"] += 1
+        if self.expert_in_control:
+            self.stats["switches_back"] += 1
+        self.expert_in_control = False
+        return Decision(ControlSource.POLICY, labeled=False, gate_score=score)
+
+    def episode_params(self) -> dict:
+        return {**self.config.params(), "thresholds": self.thresholds}
+
+    def episode_stats(self) -> dict:
+        return dict(self.stats)
+
+
+def classifier_score(gate, features: np.ndarray) -> float:
+    """P(unsafe) of the bundle's classifier at one state."""
+    from lerobot_dagger.gating.networks import predict
+
+    return float(predict(gate.nets["classifier"], features[None])[0])
