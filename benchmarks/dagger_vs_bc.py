@@ -97,19 +97,23 @@ def main() -> None:
         )
 
 
-HEADER = f"{'strategy':<16}{'round':>6}{'labels':>10}{'switches':>10}{'gated':>8}{'success':>10}{'95% CI':>16}"
+HEADER = (f"{'strategy':<16}{'round':>6}{'labels':>10}{'cost':>10}{'switches':>10}{'gated':>8}{'success':>10}"
+          f"{'95% CI':>16}{'wall s':>9}")
 
 
 def print_rows(rows: list[dict]) -> None:
-    """One line per round: cumulative expert labels and context switches (per strategy, in row order), the
-    fraction of steps a learned gate gave the expert, success and its interval."""
+    """One line per round: cumulative expert labels, expert cost (`--cost.*`) and context switches (per strategy,
+    in row order), the fraction of steps a learned gate gave the expert, success and its interval, and the round's
+    wall seconds without its evaluation (collection + training + gate fit)."""
     switches: dict[str, int] = {}
     for m in rows:
         switches[m["strategy"]] = switches.get(m["strategy"], 0) + int(m.get("context_switches", 0))
         gated = f"{m['gate_fraction_gated']:.2f}" if "gate_fraction_gated" in m else "-"
         ci = f"[{m['success_ci_low']:.2f}, {m['success_ci_high']:.2f}]"
-        print(f"{m['strategy']:<16}{m['round']:>6}{m['cumulative_expert_labels']:>10}{switches[m['strategy']]:>10}"
-              f"{gated:>8}{m['success_rate']:>10.2f}{ci:>16}")
+        cost = f"{m['cumulative_expert_cost']:.0f}" if "cumulative_expert_cost" in m else "-"
+        wall = sum(m.get(k, 0) for k in ("collect_seconds", "train_seconds", "gate_fit_seconds"))
+        print(f"{m['strategy']:<16}{m['round']:>6}{m['cumulative_expert_labels']:>10}{cost:>10}"
+              f"{switches[m['strategy']]:>10}{gated:>8}{m['success_rate']:>10.2f}{ci:>16}{wall:>9.0f}")
 
 
 def reevaluate(configs, metrics, n: int, path: Path, *, title: str, num_envs: int = 1) -> None:

@@ -8,19 +8,24 @@ an episode with its provenance (`provenance.EpisodeMeta`). Seeds: collection epi
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
-from lerobot_dagger.checkpoints import checkpoint_hash
-from lerobot_dagger.config import CollectionSettings, SceneSettings
+from lerobot_dagger.checkpoints import checkpoint_hash, resolve_checkpoint
+from lerobot_dagger.config import CollectionSettings, CostSettings, SceneSettings
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.gating.bundle import GateBundle, bundle_hash
+from lerobot_dagger.gating.frames import read_frames
 from lerobot_dagger.provenance import INFO, EpisodeMeta, read_episode_table
 from lerobot_dagger.recorder import DaggerRecorder
-from lerobot_dagger.rollout import RolloutSpec, iter_episodes
-from lerobot_dagger.strategies import StrategyConfig, make_strategy
+from lerobot_dagger.rollout import RolloutSpec, iter_episodes, label_from_state
+from lerobot_dagger.schema import EXPERT_LABELED, GATE_SCORE
+from lerobot_dagger.state_queries import load_states, save_states
+from lerobot_dagger.strategies import QueryConfig, StrategyConfig, make_strategy
 
 logger = logging.getLogger(__name__)
 
@@ -42,7 +47,8 @@ def round_counts(table, round_index: int) -> dict:
     rows = table[table["dagger_round"] == round_index]
     return {
         "episodes": len(rows), "frames": int(rows["length"].sum()),
-        "expert_labels": int(rows["n_expert_labels"].sum()), "expert_time_steps": int(rows["expert_steps"].sum()),
+        "expert_labels": int(rows["n_expert_labels"].sum()), "expert_cost": float(rows["expert_cost"].sum()),
+        "expert_time_steps": int(rows["expert_steps"].sum()),
         "interventions": int(rows["n_interventions"].sum()), "context_switches": int(rows["n_context_switches"].sum()),
         "collect_successes": int(rows["success"].fillna(False).astype(bool).sum()),
     }
@@ -61,6 +67,44 @@ def _open_recorder(dataset_root: Path, scene: SceneSettings, collection: Collect
     return recorder, None
 
 
+def _checkpoint_chunk_size(checkpoint: str) -> int:
+    config = json.loads((resolve_checkpoint(checkpoint) / "config.json").read_text())
+    return int(config.get("chunk_size") or config.get("horizon") or 1)
+
+
+def _label_queries(recorder, root: Path, *, scene, collection, strategy: QueryConfig, round_index: int, seeds,
+                   checkpoint: str, cost: CostSettings, params: dict) -> None:
+    """The query phase of a label-budget round: pick states from the round's rollouts and record each one's labels as
+    an episode (`state_queries`). Queries already recorded (a resumed round) are not repeated."""
+    table = read_episode_table(root)
+    rows = table[table["dagger_round"] == round_index]
+    extras = [json.loads(e or "{}") for e in rows["extra"]]
+    done = {(q["episode_index"], q["frame_index"]) for e in extras if (q := e.get("query_of"))}
+    rollouts = rows[[("query_of" not in e) for e in extras]]
+    frames = read_frames(root, rollouts["episode_index"].tolist(), [GATE_SCORE])
+    scores = [np.stack(g[GATE_SCORE].to_numpy()).reshape(-1) for _, g in frames.groupby("episode_index", sort=False)]
+    order = frames["episode_index"].drop_duplicates().tolist()
+    picks = strategy.select(scores, np.random.default_rng([round_index, *seeds]))
+    env, expert = scene.make_env(), collection.expert.make(scene.task)
+    steps = strategy.steps_per_query(_checkpoint_chunk_size(checkpoint))
+    ckpt_hash = checkpoint_hash(checkpoint)
+    states: dict[int, list] = {}
+    for pos, frame in tqdm(picks, desc=f"round {round_index} queries ({strategy.type})", unit="query"):
+        source = int(order[pos])
+        if (source, frame) in done:
+            continue
+        if source not in states:
+            states[source] = load_states(root, source)
+        labels = label_from_state(env, expert, states[source][frame], steps, recorder.features, scene.episode_length)
+        for f in labels:
+            recorder.add_frame(f)
+        recorder.save_episode(EpisodeMeta(
+            round=round_index, strategy=strategy.type, strategy_params=params, checkpoint_path=checkpoint,
+            checkpoint_hash=ckpt_hash, expert_cost=cost.cost(len(labels), state_queries=1),
+            extra={"query_of": {"episode_index": source, "frame_index": frame}, "n_state_queries": 1},
+        ))
+
+
 def collect_round(
     dataset_root: Path,
     *,
@@ -73,6 +117,7 @@ def collect_round(
     repo_id: str = "local/dagger",
     live=None,
     gate: str | None = None,
+    cost: CostSettings | None = None,
 ) -> dict:
     """Roll out `seeds` under `strategy` and append them to the dataset as round `round_index`.
 
@@ -81,12 +126,15 @@ def collect_round(
     skipped. Returns the round's counts (`round_counts`). `live` (a `rerun_logging.LiveView`) shows the frames as
     they are recorded (streamed step by step with one env process, per finished episode with more). `gate` is the
     round's gate folder for gated strategies; its content hash and the strategy's counters go to each episode's
-    `extra` (`gate_path`, `gate_hash`, `gate_stats`).
+    `extra` (`gate_path`, `gate_hash`, `gate_stats`). `cost` (default `CostSettings()`) prices each episode's
+    expert labels (`expert_cost` in the episode table).
     """
     dataset_root = Path(dataset_root)
     scene.validate()
     collection.validate()
     strategy.validate()
+    cost = cost or CostSettings()
+    cost.validate()
     recorder, table = _open_recorder(dataset_root, scene, collection, repo_id)
     done = set() if table is None else set(table.loc[table["dagger_round"] == round_index, "seed"].dropna().astype(int))
     todo = [s for s in seeds if s not in done]
@@ -118,10 +166,17 @@ def collect_round(
                 continue
             for frame in result.frames:
                 recorder.add_frame(frame)
-            recorder.save_episode(EpisodeMeta(
+            episode_index = recorder.save_episode(EpisodeMeta(
                 round=round_index, strategy=strategy.type, strategy_params=params, checkpoint_path=checkpoint,
                 checkpoint_hash=ckpt_hash, seed=result.seed, success=result.success,
+                expert_cost=cost.cost(sum(bool(f[EXPERT_LABELED][0]) for f in result.frames)),
                 extra={**({"unstable": True} if result.unstable else {}), **gate_extra,
                        **({"gate_stats": result.strategy_stats} if result.strategy_stats else {})},
             ))
+            if result.states:
+                save_states(dataset_root, episode_index, result.states)
+        if isinstance(strategy, QueryConfig):
+            recorder.flush()
+            _label_queries(recorder, dataset_root, scene=scene, collection=collection, strategy=strategy,
+                           round_index=round_index, seeds=seeds, checkpoint=checkpoint, cost=cost, params=params)
     return round_counts(read_episode_table(dataset_root), round_index)

@@ -23,7 +23,7 @@ from pathlib import Path
 from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_dagger.collection import collect_round, collection_seed
-from lerobot_dagger.config import CollectionSettings, EvalSettings, SceneSettings, TrainSettings
+from lerobot_dagger.config import CollectionSettings, CostSettings, EvalSettings, SceneSettings, TrainSettings
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.evaluate import evaluate
 from lerobot_dagger.loop import RunConfig, read_progress, run
@@ -90,6 +90,8 @@ class RecordDemosConfig:
     round: int = 0
     # How demonstrations are executed, e.g. `--demos.execution_noise_std=0.02` (DART disturbances, clean labels).
     demos: BCConfig = field(default_factory=BCConfig)
+    # The expert-cost model (`expert_cost` per episode).
+    cost: CostSettings = field(default_factory=CostSettings)
 
 
 @dataclass
@@ -109,6 +111,10 @@ class CollectConfig:
     seed: int = 0
     # Round index of the new episodes; None = one more than the dataset's highest round.
     round: int | None = None
+    # Gated strategies: the gate folder fit for this checkpoint (`train/round_XX/gate` of a run).
+    gate: str | None = None
+    # The expert-cost model (`expert_cost` per episode).
+    cost: CostSettings = field(default_factory=CostSettings)
 
 
 def _check_collection_args(root, episodes: int, seed: int) -> None:
@@ -134,7 +140,7 @@ def record_demos(cfg: RecordDemosConfig) -> dict:
     with _live_view(cfg.root, cfg.collection) as live:
         return collect_round(
             Path(cfg.root), scene=cfg.scene, collection=cfg.collection, strategy=cfg.demos, round_index=cfg.round,
-            seeds=seeds, checkpoint=None, repo_id=f"local/{Path(cfg.root).name}", live=live,
+            seeds=seeds, checkpoint=None, repo_id=f"local/{Path(cfg.root).name}", live=live, cost=cfg.cost,
         )
 
 
@@ -145,6 +151,9 @@ def collect(cfg: CollectConfig) -> dict:
         raise ConfigError(f"--root must be an existing LeRobot dataset (record demos first), got {cfg.root}")
     if cfg.strategy.needs_policy and cfg.checkpoint is None:
         raise ConfigError(f"strategy {cfg.strategy.type!r} needs --checkpoint=<pretrained_model or run folder>")
+    if cfg.strategy.needs_signals and cfg.gate is None:
+        raise ConfigError(f"strategy {cfg.strategy.type!r} needs --gate=<the gate folder fit for the checkpoint, "
+                          f"e.g. RUN/train/round_XX/gate>")
     table = read_episode_table(cfg.root)
     round_index = cfg.round if cfg.round is not None else int(table["dagger_round"].max()) + 1 if len(table) else 0
     seeds = [collection_seed(cfg.seed, round_index, i) for i in range(cfg.episodes)]
@@ -158,6 +167,8 @@ def collect(cfg: CollectConfig) -> dict:
             seeds=seeds,
             checkpoint=cfg.checkpoint,
             live=live,
+            gate=cfg.gate,
+            cost=cfg.cost,
         )
     return counts | {"round": round_index}
 

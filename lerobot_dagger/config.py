@@ -135,6 +135,35 @@ class CollectionSettings:
 
 
 @dataclass
+class CostSettings:
+    """One expert-cost model for every strategy (`--cost.*`, Sekhari et al.'s "Stagger" seed): what expert effort
+    costs, in units of one isolated state query.
+
+    An episode's cost is `state_query · q + trajectory_factor · (labels − q)`, with `labels` its expert-labelled
+    frames and `q` those that were isolated state queries (the label-budget strategies' queried states). Every other
+    label is part of a trajectory the expert drove or annotated and costs the discounted `trajectory_factor` per
+    frame: a demonstration (`bc`, round 0), the labels of a β-DAgger rollout, a takeover's frames (`hg_dagger` and
+    the gated strategies), and the continuation of a queried state's action chunk.
+    """
+
+    state_query: float = 1.0
+    # C: the cost of one frame of a trajectory, relative to a state query (a demonstration is cheaper per state).
+    trajectory_factor: float = 0.2
+
+    def validate(self) -> None:
+        for name in ("state_query", "trajectory_factor"):
+            value = getattr(self, name)
+            ok = isinstance(value, (int, float)) and math.isfinite(value) and value > 0
+            _require(ok, f"cost.{name}", value, "a finite number > 0")
+
+    def cost(self, labels: int, state_queries: int = 0) -> float:
+        """The cost of `labels` expert-labelled frames of which `state_queries` were isolated state queries."""
+        if not 0 <= state_queries <= labels:
+            raise ValueError(f"state_queries={state_queries} must be in [0, labels={labels}]")
+        return self.state_query * state_queries + self.trajectory_factor * (labels - state_queries)
+
+
+@dataclass
 class TrainingViewConfig:
     """Which frames the trainer samples and which chunk targets count in the loss (`training_view`).
 

@@ -38,6 +38,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot_dagger.collection import MAX_EPISODES_PER_ROUND, collect_round, collection_seed
 from lerobot_dagger.config import (
     CollectionSettings,
+    CostSettings,
     EvalSettings,
     SceneSettings,
     TrainSettings,
@@ -74,6 +75,8 @@ class RunConfig:
     rounds: int = 2
     episodes_per_round: int = 5
     collection: CollectionSettings = field(default_factory=CollectionSettings)
+    # The expert-cost model (`expert_cost` per episode and `cumulative_expert_cost` per round).
+    cost: CostSettings = field(default_factory=CostSettings)
     train: TrainSettings = field(default_factory=TrainSettings)
     eval: EvalSettings = field(default_factory=EvalSettings)
     # Base of every seed: collection episodes, training and held-out evaluation seeds.
@@ -94,7 +97,7 @@ class RunConfig:
             raise ConfigError(f"rounds={self.rounds!r} is invalid; expected an integer >= 0")
         if self.seed < 0:
             raise ConfigError(f"seed={self.seed!r} is invalid; expected an integer >= 0")
-        for part in (self.scene, self.collection, self.train, self.eval, self.demos, self.strategy):
+        for part in (self.scene, self.collection, self.cost, self.train, self.eval, self.demos, self.strategy):
             part.validate()
 
 
@@ -120,15 +123,16 @@ def _write_progress(out: Path, progress: dict) -> None:
     atomic_write_bytes(out / "progress.json", json.dumps(progress, indent=2).encode())
 
 
-def _completed_metrics(metrics_path: Path, progress: dict) -> int:
+def _completed_metrics(metrics_path: Path, progress: dict) -> tuple[int, float]:
     """Keep the metrics rows of completed rounds only (a row is written after its round completes); returns the
-    cumulative expert labels so far."""
+    cumulative expert labels and cost so far."""
     if not metrics_path.exists():
-        return 0
+        return 0, 0.0
     rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
     rows = [r for r in rows if r["round"] in progress["completed_rounds"]]
     metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    return max((r["cumulative_expert_labels"] for r in rows), default=0)
+    last = max(rows, key=lambda r: r["round"], default={})
+    return last.get("cumulative_expert_labels", 0), last.get("cumulative_expert_cost", 0.0)
 
 
 def _run_round(cfg: RunConfig, out: Path, r: int, checkpoint: str | None, gate: str | None, live):
@@ -142,7 +146,7 @@ def _run_round(cfg: RunConfig, out: Path, r: int, checkpoint: str | None, gate: 
         out / "dataset", scene=cfg.scene, collection=cfg.collection, strategy=strategy, round_index=r,
         seeds=[collection_seed(cfg.seed, r, i) for i in range(n)],
         checkpoint=checkpoint if strategy.needs_policy else None, repo_id=f"local/{out.name}", live=live,
-        gate=gate if r > 0 and gated else None,
+        gate=gate if r > 0 and gated else None, cost=cfg.cost,
     )
     collect_seconds = time.perf_counter() - t_collect
     train_dir = out / "train" / f"round_{r:02d}"
@@ -187,7 +191,7 @@ def run(cfg: RunConfig) -> Path:
     save_config(cfg, out / "config.json")
     progress = read_progress(out)
     metrics_path = out / "metrics.jsonl"
-    cumulative_labels = _completed_metrics(metrics_path, progress)
+    cumulative_labels, cumulative_cost = _completed_metrics(metrics_path, progress)
     live = None
     if cfg.collection.viz:
         live = LiveView(f"lerobot_dagger/{cfg.scene.task}", save_path=out / "live.rrd", spawn=True)
@@ -199,7 +203,8 @@ def run(cfg: RunConfig) -> Path:
             continue
         row, checkpoint, gate = _run_round(cfg, out, r, checkpoint, gate, live)
         cumulative_labels += row["expert_labels"]
-        row = {**row, "cumulative_expert_labels": cumulative_labels}
+        cumulative_cost += row["expert_cost"]
+        row = {**row, "cumulative_expert_labels": cumulative_labels, "cumulative_expert_cost": cumulative_cost}
         with metrics_path.open("a") as f:
             f.write(json.dumps(row) + "\n")
         progress["completed_rounds"].append(r)

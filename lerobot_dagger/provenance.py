@@ -34,7 +34,7 @@ COUNT_FIELDS = ("n_expert_labels", "n_interventions", "n_intervention_steps", "n
 #: Columns of the episode table, in order (see `read_episode_table` for their meaning).
 SIDECAR_COLUMNS = [
     "episode_index", "dagger_round", "strategy", "strategy_params", "checkpoint_path", "checkpoint_hash",
-    "seed", "success", "length", *COUNT_FIELDS, "task", "source", "recorded_at", "extra",
+    "seed", "success", "length", *COUNT_FIELDS, "expert_cost", "task", "source", "recorded_at", "extra",
 ]
 _INT_COLUMNS = ["episode_index", "dagger_round", "length", *COUNT_FIELDS]
 _STRING_COLUMNS = ["strategy", "strategy_params", "checkpoint_path", "checkpoint_hash", "task", "source",
@@ -54,6 +54,8 @@ class EpisodeMeta:
         seed: env reset seed of the episode. success: task success (None if unknown).
         n_expert_labels, n_interventions, n_intervention_steps, n_context_switches, expert_steps: leave None; the
             recorder derives them from the frames (`episode_counts`). A value given must equal the derived one.
+        expert_cost: the episode's expert effort under the run's cost model (`config.CostSettings.cost`); None
+            when unknown (e.g. episodes recorded by other tools).
         extra: any further JSON-serialisable per-episode data.
     """
 
@@ -69,6 +71,7 @@ class EpisodeMeta:
     n_intervention_steps: int | None = None
     n_context_switches: int | None = None
     expert_steps: int | None = None
+    expert_cost: float | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -124,6 +127,7 @@ def sidecar_row(episode_index: int, length: int, task: str, meta: EpisodeMeta, s
         "success": None if meta.success is None else bool(meta.success),
         "length": int(length),
         **{k: int(getattr(meta, k)) for k in COUNT_FIELDS},
+        "expert_cost": None if meta.expert_cost is None else float(meta.expert_cost),
         "task": task,
         "source": source,
         "recorded_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -209,6 +213,7 @@ def sidecar_frame(rows: list[dict]) -> pd.DataFrame:
     df[_INT_COLUMNS] = df[_INT_COLUMNS].astype("int64")
     df["seed"] = df["seed"].astype("Int64")
     df["success"] = df["success"].astype("boolean")
+    df["expert_cost"] = df["expert_cost"].astype("float64")
     for c in _STRING_COLUMNS:
         df[c] = df[c].astype("string")
     return df.sort_values("episode_index").reset_index(drop=True)
@@ -220,8 +225,8 @@ def _sidecar_schema():
     import pyarrow as pa
 
     arrow_schema = pa.Schema.from_pandas(sidecar_frame([]), preserve_index=False)
-    conv = {f.name: (int if pa.types.is_integer(f.type) else bool if pa.types.is_boolean(f.type) else str)
-            for f in arrow_schema}
+    conv = {f.name: (int if pa.types.is_integer(f.type) else bool if pa.types.is_boolean(f.type)
+                     else float if pa.types.is_floating(f.type) else str) for f in arrow_schema}
     return arrow_schema, conv
 
 
@@ -314,6 +319,7 @@ def derive_episode_table(root: str | Path, *, source: str = "derived", dagger_ro
                 "success": None,
                 "length": n,
                 **episode_counts(iv, cs, el),
+                "expert_cost": None,
                 "task": task[0] if len(task) == 1 else json.dumps(task),
                 "source": source,
                 "recorded_at": None,
@@ -329,7 +335,8 @@ def read_episode_table(root: str | Path) -> pd.DataFrame:
     Columns (`SIDECAR_COLUMNS`): episode_index, dagger_round, strategy, strategy_params (JSON str),
     checkpoint_path, checkpoint_hash, seed (Int64, nullable), success (boolean, nullable), length (frames),
     n_expert_labels, n_interventions (takeovers), n_intervention_steps, n_context_switches, expert_steps
-    (frames not under policy control), task, source ("recorded", "demo:<repo_id>/<ep>", "rollout:...", ...),
+    (frames not under policy control), expert_cost (float, NaN when unknown), task, source ("recorded",
+    "demo:<repo_id>/<ep>", "rollout:...", ...),
     recorded_at (ISO time), extra (JSON str).
 
     Without a sidecar consistent with `meta/episodes` (same episodes, same lengths), the table is derived from the
@@ -368,6 +375,7 @@ ROUND_COLUMNS = [
     "episodes",
     "frames",
     "expert_labels",
+    "expert_cost",
     "interventions",
     "intervention_steps",
     "expert_steps",
@@ -388,7 +396,8 @@ def _gated_fraction(extras: pd.Series) -> float:
 
 
 def round_table(root_or_table: str | Path | pd.DataFrame) -> pd.DataFrame:
-    """Per-round summary (`ROUND_COLUMNS`): episodes, frames, expert_labels, interventions, intervention_steps,
+    """Per-round summary (`ROUND_COLUMNS`): episodes, frames, expert_labels, expert_cost (NaN when no episode has
+    one), interventions, intervention_steps,
     expert_steps, context_switches, gated_fraction (steps a gated strategy's learned gate gave the expert, NaN for
     strategies without one), successes, success_rate (over episodes with known success; NaN if none),
     strategies."""
@@ -402,6 +411,7 @@ def round_table(root_or_table: str | Path | pd.DataFrame) -> pd.DataFrame:
                 "episodes": len(g),
                 "frames": int(g["length"].sum()),
                 "expert_labels": int(g["n_expert_labels"].sum()),
+                "expert_cost": float(g["expert_cost"].sum(min_count=1)),
                 "interventions": int(g["n_interventions"].sum()),
                 "intervention_steps": int(g["n_intervention_steps"].sum()),
                 "expert_steps": int(g["expert_steps"].sum()),

@@ -57,6 +57,9 @@ class EpisodeResult:
     unstable: bool = False
     #: The strategy's own counters of the episode (`Strategy.episode_stats`).
     strategy_stats: dict = field(default_factory=dict)
+    #: The simulator state before each frame's action (`SimState`, one per frame) when the strategy queries states
+    #: after the rollout (`StrategyConfig.online_expert` False); else empty.
+    states: list = field(default_factory=list, repr=False)
 
 
 def _frame(obs: dict, features: dict, decision: Decision, label, executed, proposal) -> dict:
@@ -112,7 +115,8 @@ def run_episode(
     if policy is not None:
         policy.reset()
     uses_policy = policy is not None and (strategy is None or strategy.config.needs_policy)
-    frames, stage, t = [], 0, 0
+    frames, states, stage, t = [], [], 0, 0
+    online_expert = strategy is not None and strategy.config.online_expert
     success_step = None  # step count at the first success
     expert_in_control = None
     sim = env.unwrapped
@@ -121,7 +125,10 @@ def run_episode(
         if strategy is None:
             label, decision = None, _AUTONOMOUS
         else:
-            label = expert.act(sim.get_state())
+            state = sim.get_state()
+            label = expert.act(state) if online_expert else None
+            if not online_expert:
+                states.append(state)
             decision = strategy.decide(proposal, label, _signals(strategy, obs, policy, doubt))
         executed = proposal if strategy is None else strategy.execute(decision, proposal, label)
         if uses_policy and expert_in_control is not None and decision.expert_acts != expert_in_control:
@@ -139,7 +146,8 @@ def run_episode(
             # valid); the episode ends there, not the round (a success reached before the post-success steps stays).
             logger.warning("episode seed %d ended early: %s", seed, err)
             return EpisodeResult(seed=seed, success=success_step is not None, length=t + 1, frames=frames,
-                                 max_reward_stage=stage, unstable=True, strategy_stats=_stats(strategy))
+                                 max_reward_stage=stage, unstable=True, strategy_stats=_stats(strategy),
+                                 states=states)
         t += 1
         stage = max(stage, int(info["reward_stage"]))
         if success_step is None and info["is_success"]:
@@ -148,7 +156,33 @@ def run_episode(
         if truncated or (success_step is not None and t - success_step >= post_success_steps):
             break
     return EpisodeResult(seed=seed, success=success_step is not None, length=t, frames=frames, max_reward_stage=stage,
-                         strategy_stats=_stats(strategy))
+                         strategy_stats=_stats(strategy), states=states)
+
+
+_QUERY_LABEL = Decision(source=schema.ControlSource.EXPERT, labeled=True, segment=schema.Segment.CORRECTION)
+
+
+def label_from_state(env, expert, state, steps: int, features: dict[str, dict], episode_length: int) -> list[dict]:
+    """A state query's labelled segment: restore `state` (a `SimState` saved during a rollout) and let the expert act
+    for up to `steps` control steps (fewer at the episode's time limit `episode_length` or if the physics diverges).
+
+    Returns recorder frames: the expert in control, every action its label, `segment=CORRECTION`, no learner.
+    With the default expert options the first label is exactly the one the expert would have given online.
+    """
+    sim = env.unwrapped
+    obs = sim.set_state(state)
+    expert.reset()  # no delay buffer carried over from another state
+    frames = []
+    for k in range(steps):
+        label = expert.act(sim.get_state())
+        frames.append(_frame(obs, features, _QUERY_LABEL, label, label, None))
+        if state.step + k + 1 >= episode_length:
+            break
+        try:
+            obs, *_ = sim.step(label)
+        except SimulationUnstableError:
+            break
+    return frames
 
 
 def _stats(strategy: Strategy | None) -> dict:
@@ -159,8 +193,8 @@ def _signals(strategy: Strategy, obs: dict, policy: PolicyRunner | None, doubt: 
     """The step's `StepSignals` for a gated strategy (None for the others)."""
     if not strategy.config.needs_signals:
         return None
-    keys = strategy.gate.feature_keys
-    features = features_of(schema.observation_to_frame(obs, {k: {} for k in keys}), keys)
+    keys = strategy.gate.feature_keys if strategy.gate is not None else []
+    features = features_of(schema.observation_to_frame(obs, {k: {} for k in keys}), keys) if keys else None
     value = float(doubt.doubt(policy.frames(obs))[0]) if doubt is not None else float("nan")
     return StepSignals(features=features, doubt=value)
 
@@ -198,9 +232,9 @@ class _Worker:
                 f"None")
         self.policy = PolicyRunner(spec.checkpoint, spec.device) if needs_policy else None
         self.doubt = None
-        doubt_settings = getattr(spec.strategy, "doubt_settings", None)
+        doubt_settings = spec.strategy.doubt_settings if spec.strategy is not None else None
         if doubt_settings is not None:
-            members = [PolicyRunner(m, spec.device) for m in gate.members]
+            members = [PolicyRunner(m, spec.device) for m in (gate.members if gate is not None else [])]
             self.doubt = DoubtEstimator(doubt_settings, self.policy, members)
 
     def run(self, seed: int, on_frame=None) -> EpisodeResult:

@@ -9,7 +9,14 @@ from pathlib import Path
 import pytest
 from fixtures import tiny_run_config
 
-from lerobot_dagger.config import CollectionSettings, EvalSettings, ExpertSettings, SceneSettings, TrainSettings
+from lerobot_dagger.config import (
+    CollectionSettings,
+    CostSettings,
+    EvalSettings,
+    ExpertSettings,
+    SceneSettings,
+    TrainSettings,
+)
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.loop import load_config
 from lerobot_dagger.strategies import DAggerConfig
@@ -66,11 +73,23 @@ def test_bad_config_values():
         (TrainSettings(batch_size=True), "train.batch_size=True"),
         (EvalSettings(episodes=0), "eval.episodes=0"),
         (EvalSettings(num_envs=-1), "eval.num_envs=-1"),
+        (CostSettings(trajectory_factor=0.0), "cost.trajectory_factor=0.0"),
+        (CostSettings(trajectory_factor=-0.2), "cost.trajectory_factor=-0.2"),
+        (CostSettings(state_query=float("inf")), "cost.state_query=inf"),
     ],
 )
 def test_stage_settings_refuse_bad_values_naming_the_field(settings, match):
     with pytest.raises(ConfigError, match=match):
         settings.validate()
+
+
+def test_cost_model_prices_queries_and_trajectory_frames():
+    cost = CostSettings(state_query=1.0, trajectory_factor=0.25)
+    assert cost.cost(400) == 100.0  # a 400-frame demonstration
+    assert cost.cost(20, state_queries=1) == 1.0 + 0.25 * 19  # one queried state and its chunk's continuation
+    assert cost.cost(3, state_queries=3) == 3.0  # isolated single-frame queries
+    with pytest.raises(ValueError, match="state_queries=5"):
+        cost.cost(3, state_queries=5)
 
 
 def test_warm_started_trainings_take_their_own_step_count():

@@ -64,6 +64,10 @@ def test_tiny_run_layout_counts_and_labels(tiny_run):
     metrics = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [m["round"] for m in metrics] == [0, 1]
     assert metrics[1]["cumulative_expert_labels"] == int(table.n_expert_labels.sum()) == 80
+    # The default cost model: every label here is part of a trajectory (demos, β-DAgger rollouts): C = 0.2 each.
+    np.testing.assert_allclose(table.expert_cost, 0.2 * table.n_expert_labels)
+    assert metrics[1]["cumulative_expert_cost"] == pytest.approx(0.2 * 80)
+    assert rounds["expert_cost"].tolist() == pytest.approx([8.0, 8.0])
     for m in metrics:
         assert 0.0 <= m["success_ci_low"] <= m["success_rate"] <= m["success_ci_high"] <= 1.0
         assert m["n_eval_episodes"] == 2 and m["train_seconds"] > 0

@@ -14,7 +14,10 @@ from lerobot_dagger.strategies.ensemble_dagger import EnsembleDAggerConfig
 from lerobot_dagger.strategies.gated import GatedConfig
 from lerobot_dagger.strategies.hg_dagger import HGDAggerConfig
 from lerobot_dagger.strategies.lazy_dagger import LazyDAggerConfig
+from lerobot_dagger.strategies.lazy_dagger_query import LazyDAggerQueryConfig
+from lerobot_dagger.strategies.queries import QueryConfig
 from lerobot_dagger.strategies.safe_dagger import SafeDAggerConfig
+from lerobot_dagger.strategies.stagger import StaggerConfig, WarmStaggerConfig
 from lerobot_dagger.strategies.thrifty_dagger import ThriftyDAggerConfig
 
 __all__ = [
@@ -25,11 +28,15 @@ __all__ = [
     "GatedConfig",
     "HGDAggerConfig",
     "LazyDAggerConfig",
+    "LazyDAggerQueryConfig",
+    "QueryConfig",
     "SafeDAggerConfig",
+    "StaggerConfig",
     "StepSignals",
     "Strategy",
     "StrategyConfig",
     "ThriftyDAggerConfig",
+    "WarmStaggerConfig",
     "make_strategy",
     "register_strategy",
 ]

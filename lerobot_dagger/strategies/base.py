@@ -65,6 +65,17 @@ class StrategyConfig(draccus.ChoiceRegistry, abc.ABC):
         return False
 
     @property
+    def online_expert(self) -> bool:
+        """Whether the expert labels every state during the rollout (False for the label-budget strategies: the
+        learner rolls out alone and chosen states are labelled afterwards from saved simulator states)."""
+        return True
+
+    @property
+    def doubt_settings(self):
+        """The doubt estimator (`gating.doubt.DoubtSettings`) whose value the rollout puts in `StepSignals`, or None."""
+        return None
+
+    @property
     def episodes_independent(self) -> bool:
         """False when an episode depends on the earlier ones of its round (online threshold refits): such rounds
         are collected in one process, in seed order."""
@@ -87,7 +98,7 @@ class StepSignals:
         doubt: the learner's doubt at this state (`gating.doubt`), NaN when the strategy uses none.
     """
 
-    features: np.ndarray
+    features: np.ndarray | None
     doubt: float = float("nan")
 
 

@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lerobot_dagger.gating.doubt import DoubtSettings
 from lerobot_dagger.gating.networks import GateNetSettings
 from lerobot_dagger.schema import ControlSource, Segment
 from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, require
@@ -42,11 +41,6 @@ class GatedConfig(StrategyConfig, abc.ABC):
     @property
     def needs_signals(self) -> bool:
         return True
-
-    @property
-    def doubt_settings(self) -> DoubtSettings | None:
-        """The doubt estimator the strategy reads (None: it uses no doubt)."""
-        return None
 
     def validate(self) -> None:
         self.gate_net.validate()

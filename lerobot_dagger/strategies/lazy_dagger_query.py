@@ -1,0 +1,56 @@
+"""`lazy_dagger_query`: LazyDAgger's query-selection form (Haridas et al. 2023, "DADAgger"; seed
+`002_75b61c2f49d3304d.txt`, where it is LazyDAgger's first form).
+
+The learner rolls out alone; at every visited state its doubt U(s) is computed from M dropout passes
+(`gating.doubt`, `doubt.passes`; `gate_score` = U(s)). After the round's rollouts only the ⌈`fraction` · N⌉ states
+of highest doubt among the round's N visited states are labelled (`selection="doubt"`), or the same count drawn
+uniformly (`selection="random"`, the control the paper compares against).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot_dagger.gating.doubt import DoubtSettings
+from lerobot_dagger.state_queries import query_count, select_top, select_uniform
+from lerobot_dagger.strategies.base import StrategyConfig, register_strategy, require
+from lerobot_dagger.strategies.queries import QueryConfig, QueryStrategy
+
+SELECTIONS = ("doubt", "random")
+
+
+@StrategyConfig.register_subclass("lazy_dagger_query")
+@dataclass
+class LazyDAggerQueryConfig(QueryConfig):
+    # α: the fraction of the round's visited states that are labelled, in (0, 1].
+    fraction: float = 0.2
+    selection: str = "doubt"
+    doubt: DoubtSettings = field(default_factory=DoubtSettings)
+
+    @property
+    def needs_signals(self) -> bool:
+        return True
+
+    @property
+    def doubt_settings(self) -> DoubtSettings:
+        return self.doubt
+
+    def validate(self) -> None:
+        super().validate()
+        self.doubt.validate()
+        require(isinstance(self.fraction, (int, float)) and 0 < self.fraction <= 1,
+                f"strategy.fraction={self.fraction!r} is invalid; expected a fraction in (0, 1]")
+        require(self.selection in SELECTIONS,
+                f"strategy.selection={self.selection!r} is invalid; expected one of {list(SELECTIONS)}")
+        require(self.doubt.estimator == "mc_dropout", f"strategy.doubt.estimator={self.doubt.estimator!r} is not "
+                "supported here; expected 'mc_dropout' (the ensemble's members are trained for gated strategies)")
+
+    def select(self, scores, rng):
+        if self.selection == "doubt":
+            return select_top(scores, self.fraction)
+        return select_uniform([len(s) for s in scores], query_count(sum(len(s) for s in scores), self.fraction), rng)
+
+
+@register_strategy(LazyDAggerQueryConfig)
+class LazyDAggerQueryStrategy(QueryStrategy):
+    pass

@@ -1,0 +1,120 @@
+"""Label-budget strategies: states saved with a rollout and labelled afterwards, Stagger's one query per rollout,
+lazy_dagger_query's top-α doubt selection, their cost, and bad parameters."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from fixtures import data_frames, tiny_run_config
+
+from lerobot_dagger import schema
+from lerobot_dagger.config import CollectionSettings, ExpertSettings, SceneSettings
+from lerobot_dagger.errors import ConfigError
+from lerobot_dagger.gating.doubt import DoubtSettings
+from lerobot_dagger.loop import run
+from lerobot_dagger.provenance import read_episode_table
+from lerobot_dagger.rollout import label_from_state
+from lerobot_dagger.state_queries import load_states, query_count, save_states, select_top, select_uniform
+from lerobot_dagger.strategies import LazyDAggerQueryConfig, StaggerConfig
+
+
+@pytest.mark.parametrize("task", ["transfer_cube", "insertion"])
+def test_labels_restored_from_saved_states_equal_the_online_labels(tmp_path, task):
+    scene = SceneSettings(task=task, episode_length=60)
+    env, expert = scene.make_env(), ExpertSettings().make(task)
+    env.reset(seed=3)
+    states, online = [], []
+    for _ in range(60):
+        state = env.unwrapped.get_state()
+        states.append(state)
+        online.append(expert.act(state))
+        env.step(online[-1])
+    save_states(tmp_path, 7, states)
+    loaded = load_states(tmp_path, 7)
+    fresh_env, fresh_expert = scene.make_env(), ExpertSettings().make(task)
+    fresh_env.reset(seed=99)  # somewhere else entirely
+    features = scene.features()
+    for t in (0, 17, 59):
+        frames = label_from_state(fresh_env, fresh_expert, loaded[t], 5, features, scene.episode_length)
+        np.testing.assert_array_equal(frames[0][schema.EXPERT_ACTION], online[t].astype(np.float32))
+        steps = min(5, 60 - t)
+        assert len(frames) == steps  # the chunk stops at the episode's time limit
+        # the whole chunk is the expert's own trajectory from that state: its later labels are the online ones too
+        np.testing.assert_array_equal(np.stack([f[schema.EXPERT_ACTION] for f in frames]),
+                                      np.stack(online[t:t + steps]).astype(np.float32))
+        assert all(f[schema.SEGMENT][0] == schema.Segment.CORRECTION and f[schema.EXPERT_LABELED][0] for f in frames)
+
+
+def test_selections():
+    scores = [np.array([0.1, 0.9, np.nan]), np.array([0.5, 0.95, 0.2, 0.3])]
+    assert select_top(scores, 0.3) == [(1, 1), (0, 1), (1, 0)]  # ⌈0.3 · 7⌉ = 3 highest, NaN never
+    assert query_count(7, 1.0) == 7 and query_count(7, 0.01) == 1 and query_count(0, 0.5) == 0
+    picks = select_uniform([3, 4], 5, np.random.default_rng(0))
+    assert len(set(picks)) == 5 and all(f < (3, 4)[e] for e, f in picks)
+
+
+@pytest.mark.parametrize(("config", "field"), [
+    (lambda: LazyDAggerQueryConfig(fraction=0.0), "strategy.fraction=0.0"),
+    (lambda: LazyDAggerQueryConfig(fraction=1.5), "strategy.fraction=1.5"),
+    (lambda: LazyDAggerQueryConfig(selection="max"), "strategy.selection='max'"),
+    (lambda: LazyDAggerQueryConfig(doubt=DoubtSettings("ensemble")), "strategy.doubt.estimator='ensemble'"),
+    (lambda: StaggerConfig(queries=0), "strategy.queries=0"),
+    (lambda: StaggerConfig(label="trajectory"), "strategy.label='trajectory'"),
+])
+def test_bad_parameters_are_refused(config, field):
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        config().validate()
+
+
+def _queries(out):
+    table = read_episode_table(out / "dataset")
+    round1 = table[table.dagger_round == 1]
+    extras = [json.loads(e) for e in round1.extra]
+    queries = round1[[("query_of" in e) for e in extras]]
+    rollouts = round1[[("query_of" not in e) for e in extras]]
+    return table, rollouts, queries, [e["query_of"] for e in extras if "query_of" in e]
+
+
+def test_stagger_labels_one_chunk_per_rollout(tmp_path):
+    out = tmp_path / "stagger"
+    run(tiny_run_config(out, strategy=StaggerConfig(), eval_episodes=1))
+    table, rollouts, queries, sources = _queries(out)
+    assert len(rollouts) == 2 and (rollouts.n_expert_labels == 0).all() and (rollouts.expert_cost == 0).all()
+    assert sorted(s["episode_index"] for s in sources) == sorted(rollouts.episode_index)  # one per rollout
+    chunk = 5  # the tiny ACT's chunk_size
+    lengths = [min(chunk, 20 - s["frame_index"]) for s in sources]
+    assert queries.length.tolist() == lengths and (queries.n_expert_labels == queries.length).all()
+    # one state query, the rest of the chunk at the trajectory factor (C = 0.2 by default)
+    np.testing.assert_allclose(queries.expert_cost, [1.0 + 0.2 * (n - 1) for n in lengths])
+    frames = data_frames(out / "dataset")
+    rollout_frames = frames[frames.episode_index.isin(rollouts.episode_index)]
+    assert not rollout_frames[schema.EXPERT_LABELED].any()
+    assert np.isnan(np.stack(rollout_frames[schema.EXPERT_ACTION])).all()  # the expert was never asked online
+
+
+def test_lazy_dagger_query_labels_the_top_fraction_by_doubt_and_resumes_without_repeats(tmp_path):
+    out = tmp_path / "lazy_query"
+    cfg = tiny_run_config(out, strategy=LazyDAggerQueryConfig(fraction=0.1, doubt=DoubtSettings(passes=3)),
+                          eval_episodes=1)
+    run(cfg)
+    table, rollouts, queries, sources = _queries(out)
+    frames = data_frames(out / "dataset")
+    rollout_frames = frames[frames.episode_index.isin(rollouts.episode_index)]
+    doubt = rollout_frames[schema.GATE_SCORE].to_numpy(np.float64).reshape(-1)
+    n = len(doubt)
+    assert np.isfinite(doubt).all() and len(sources) == math.ceil(0.1 * n)
+    chosen = {(s["episode_index"], s["frame_index"]) for s in sources}
+    keys = list(zip(rollout_frames.episode_index, rollout_frames.frame_index, strict=True))
+    ranked = [keys[i] for i in np.argsort(-doubt, kind="stable")]
+    assert chosen == set(ranked[: len(sources)])
+    # Collecting the same round again (a resumed round) repeats neither a rollout nor a query.
+    from lerobot_dagger.collection import collect_round, collection_seed
+
+    progress = json.loads((out / "progress.json").read_text())
+    collect_round(out / "dataset", scene=cfg.scene, collection=CollectionSettings(), strategy=cfg.strategy,
+                  round_index=1, seeds=[collection_seed(0, 1, i) for i in range(2)],
+                  checkpoint=progress["checkpoints"]["0"])
+    assert len(read_episode_table(out / "dataset")) == len(table)
