@@ -164,11 +164,7 @@ def _run_round(cfg: RunConfig, out: Path, r: int, checkpoint: str | None, gate: 
     new_gate = None
     if gated:
         t1 = time.perf_counter()
-        new_gate = str(fit_round_gate(
-            cfg.strategy, dataset_root=out / "dataset", checkpoint=checkpoint, train_dir=train_dir,
-            policy=cfg.policy, settings=cfg.train, rounds=list(range(r + 1)), repo_id=f"local/{out.name}",
-            seed=cfg.seed, previous_gate=gate,
-        ))
+        new_gate = _fit_gate(cfg, out, r, checkpoint, gate)
         gate_row |= {"gate_fit_seconds": round(time.perf_counter() - t1, 2),
                      "gate_next": GateBundle.load(new_gate).thresholds, "gate_fit": GateBundle.load(new_gate).metrics}
     ev = evaluate(checkpoint, cfg.scene, cfg.eval, seed=cfg.seed)
@@ -179,6 +175,15 @@ def _run_round(cfg: RunConfig, out: Path, r: int, checkpoint: str | None, gate: 
         "train_loss": result.final_loss, "checkpoint": checkpoint, **gate_row,
     }
     return row, checkpoint, new_gate
+
+
+def _fit_gate(cfg: RunConfig, out: Path, r: int, checkpoint: str, previous_gate: str | None) -> str:
+    """Fit the gated strategy's gate of round `r`'s checkpoint (saved in the round's training folder)."""
+    return str(fit_round_gate(
+        cfg.strategy, dataset_root=out / "dataset", checkpoint=checkpoint, train_dir=out / "train" / f"round_{r:02d}",
+        policy=cfg.policy, settings=cfg.train, rounds=list(range(r + 1)), repo_id=f"local/{out.name}", seed=cfg.seed,
+        previous_gate=previous_gate,
+    ))
 
 
 def run(cfg: RunConfig) -> Path:
@@ -200,6 +205,10 @@ def run(cfg: RunConfig) -> Path:
     for r in range(cfg.rounds + 1):
         if r in progress["completed_rounds"]:
             checkpoint, gate = progress["checkpoints"][str(r)], gates.get(str(r))
+            if gate is None and isinstance(cfg.strategy, GatedConfig) and r + 1 not in progress["completed_rounds"]:
+                # resumed under a gated strategy after rounds completed without one (e.g. a shared round 0)
+                gate = gates[str(r)] = _fit_gate(cfg, out, r, checkpoint, None)
+                _write_progress(out, progress)
             continue
         row, checkpoint, gate = _run_round(cfg, out, r, checkpoint, gate, live)
         cumulative_labels += row["expert_labels"]

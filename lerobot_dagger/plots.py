@@ -5,11 +5,12 @@
 `expert_time_steps` and `interventions` (see the loop for the full list). Rates are fractions in [0, 1];
 label / step counts are frames.
 
-The figure (PNG, 4 panels side by side):
+The figure (PNG, 5 panels side by side):
 1. success rate with its confidence interval (shaded) vs cumulative expert labels, one line per run/strategy;
-2. success rate vs cumulative context switches (the operator's burden the gated strategies cut);
-3. expert time (frames the expert was in control) per round;
-4. interventions (expert / human takeovers) per round; for gated strategies, the fraction of steps their learned
+2. success rate vs cumulative expert cost (`config.CostSettings`: a state query 1, a trajectory frame C);
+3. success rate vs cumulative context switches (the operator's burden the gated strategies cut);
+4. expert time (frames the expert was in control) per round;
+5. interventions (expert / human takeovers) per round; for gated strategies, the fraction of steps their learned
    gate gave the expert is written above each bar.
 
 `plot_runs(metrics_paths, out_png)` is the library call (the loop calls it after each round);
@@ -98,7 +99,7 @@ def plot_runs(metrics_paths: Sequence[Path | str], out_png: Path | str, *, title
         for group in by_strategy.values():
             series.append((_series_label(group, p if p.is_file() else p / METRICS_FILE), group))
 
-    fig, (ax_s, ax_c, ax_t, ax_i) = plt.subplots(1, 4, figsize=(21, 4.8), constrained_layout=True)
+    fig, (ax_s, ax_k, ax_c, ax_t, ax_i) = plt.subplots(1, 5, figsize=(26, 4.8), constrained_layout=True)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     n = len(series)
     width = 0.8 / max(n, 1)
@@ -111,6 +112,8 @@ def plot_runs(metrics_paths: Sequence[Path | str], out_png: Path | str, *, title
         ax_s.plot(x, y, "o-", color=c, label=label)
         if not all(math.isnan(v) for v in lo + hi):
             ax_s.fill_between(x, lo, hi, color=c, alpha=0.18, linewidth=0)
+        if all("cumulative_expert_cost" in r for r in rows):
+            ax_k.plot([float(r["cumulative_expert_cost"]) for r in rows], y, "o-", color=c, label=label)
         switches = [float(r.get("context_switches", 0)) for r in rows]
         ax_c.plot([sum(switches[: i + 1]) for i in range(len(rows))], y, "o-", color=c, label=label)
         rounds = [int(r["round"]) for r in rows]
@@ -123,13 +126,15 @@ def plot_runs(metrics_paths: Sequence[Path | str], out_png: Path | str, *, title
                 ax_i.annotate(f"{r['gate_fraction_gated']:.0%}", (off, h), ha="center", va="bottom", fontsize=7)
     ax_s.set(xlabel="cumulative expert labels (frames)", ylabel="success rate", ylim=(-0.02, 1.02),
              title="Success vs expert labels (shaded: CI)")
+    ax_k.set(xlabel="cumulative expert cost (state queries)", ylabel="success rate", ylim=(-0.02, 1.02),
+             title="Success vs expert cost")
     ax_c.set(xlabel="cumulative context switches", ylabel="success rate", ylim=(-0.02, 1.02),
              title="Success vs context switches")
     ax_t.set(xlabel="round", ylabel="expert time (frames)", title="Expert time per round")
     ax_i.set(xlabel="round", ylabel="interventions", title="Interventions per round (% steps gated)")
     for ax in (ax_t, ax_i):
         ax.xaxis.get_major_locator().set_params(integer=True)
-    for ax in (ax_s, ax_c, ax_t, ax_i):
+    for ax in (ax_s, ax_k, ax_c, ax_t, ax_i):
         ax.grid(alpha=0.3)
     ax_s.legend(fontsize="small", loc="best")
     fig.suptitle(title or "DAgger runs")

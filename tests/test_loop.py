@@ -271,3 +271,20 @@ def test_gated_strategy_runs_end_to_end(tmp_path, name, kill):
     frames = data_frames(out / "dataset")
     round1 = frames[frames[schema.DAGGER_ROUND] == 1]
     assert np.isfinite(round1[schema.GATE_SCORE].to_numpy(np.float64)).all()
+
+
+def test_a_run_resumed_under_a_gated_strategy_fits_the_missing_gate(tiny_run, tmp_path):
+    """Rounds completed by another strategy (here β-DAgger's rounds 0-1) continue under `safe_dagger`: the gate of
+    the last completed round is fit on resume, and round 2 is collected under it."""
+    import shutil
+
+    from lerobot_dagger.gating.bundle import bundle_hash
+
+    out = tmp_path / "continued"
+    shutil.copytree(tiny_run, out)
+    run(tiny_run_config(out, strategy=_gated("safe_dagger"), rounds=2, eval_episodes=1, resume=True))
+    progress = read_progress(out)
+    assert progress["completed_rounds"] == [0, 1, 2] and set(progress["gates"]) == {"1", "2"}
+    table = read_episode_table(out / "dataset")
+    extras = [json.loads(e) for e in table[table.dagger_round == 2]["extra"]]
+    assert {e["gate_hash"] for e in extras} == {bundle_hash(progress["gates"]["1"])}
