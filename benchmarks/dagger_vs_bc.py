@@ -1,7 +1,8 @@
 """DAgger family vs behaviour cloning per expert label, on one preset, side by side.
 
 Runs `lerobot-dagger run` once per strategy with the same preset, seeds, policy and training budget (a strategy
-other than the preset's own gets its config class's defaults, e.g. `dagger`: constant β = 0.5; round 0 is
+other than the preset's own gets its config class's defaults, e.g. `dagger`: constant β = 0.5, or the options
+given as `name:field=value,field=value`, each run in `<out>/name-field=value-...`; round 0 is
 the same expert demonstrations for every strategy; `bc` then records more demonstrations per round, the others
 collect corrections), then prints per round: cumulative expert labels and held-out success with its Wilson 95%
 interval, and writes one comparison plot.
@@ -17,7 +18,8 @@ can be joined by one more call with all of them.
 
 Usage:
     python benchmarks/dagger_vs_bc.py --config_path configs/transfer_cube_cpu.yaml \
-        --strategies bc hg_dagger dagger --out outputs/compare [--threads 1] [--overrides=--rounds=2 ...] \
+        --strategies bc hg_dagger dagger lazy_dagger_query:label=frame,fraction=0.1 --out outputs/compare \
+        [--threads 1] [--overrides=--rounds=2 ...] \
         [--reeval 200 --reeval_envs 2]
 """
 
@@ -26,6 +28,8 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+
+import draccus
 
 from lerobot_dagger.loop import load_config, run
 from lerobot_dagger.strategies import StrategyConfig
@@ -65,11 +69,13 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     metrics, configs = [], []
-    for strategy in args.strategies:
-        out = args.out / strategy
+    for spec in args.strategies:
+        strategy, _, options = spec.partition(":")
+        out = args.out / spec.replace(":", "-").replace(",", "-")
         cfg = load_config(args.config_path, [f"--output_dir={out}", *args.overrides])
-        if cfg.strategy.type != strategy:  # the preset's strategy fields belong to its own type: start from defaults
-            cfg.strategy = StrategyConfig.get_choice_class(strategy)()
+        if cfg.strategy.type != strategy or options:  # the preset's fields belong to its own type: class defaults
+            cfg.strategy = draccus.parse(StrategyConfig.get_choice_class(strategy), config_path=None,
+                                         args=[f"--{kv}" for kv in options.split(",") if kv])
         cfg.resume = out.exists()
         run(cfg)
         metrics.append(out / "metrics.jsonl")

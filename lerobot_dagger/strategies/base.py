@@ -72,8 +72,9 @@ class StrategyConfig(draccus.ChoiceRegistry, abc.ABC):
 
     @property
     def doubt_settings(self):
-        """The doubt estimator (`gating.doubt.DoubtSettings`) whose value the rollout puts in `StepSignals`, or None."""
-        return None
+        """The doubt estimator (`gating.doubt.DoubtSettings`) whose value the rollout puts in `StepSignals`: the
+        config's `doubt` field where it has one, else None."""
+        return getattr(self, "doubt", None)
 
     @property
     def episodes_independent(self) -> bool:

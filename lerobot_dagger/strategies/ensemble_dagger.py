@@ -36,10 +36,6 @@ class EnsembleDAggerConfig(GatedConfig):
     # τ's fit: fraction of labelled frames whose discrepancy lies above τ.
     tau_rate: float = 0.1
 
-    @property
-    def doubt_settings(self) -> DoubtSettings:
-        return self.doubt
-
     def validate(self) -> None:
         super().validate()
         require_rate(self.chi_rate, "chi_rate")

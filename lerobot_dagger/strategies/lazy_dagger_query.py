@@ -31,10 +31,6 @@ class LazyDAggerQueryConfig(QueryConfig):
     def needs_signals(self) -> bool:
         return True
 
-    @property
-    def doubt_settings(self) -> DoubtSettings:
-        return self.doubt
-
     def validate(self) -> None:
         super().validate()
         self.doubt.validate()

@@ -44,10 +44,6 @@ class ThriftyDAggerConfig(GatedConfig):
     polyak: float = 0.995
 
     @property
-    def doubt_settings(self) -> DoubtSettings:
-        return self.doubt
-
-    @property
     def episodes_independent(self) -> bool:
         return not self.refit
 
