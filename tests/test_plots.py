@@ -30,7 +30,7 @@ def _check_png(path: Path) -> None:
     assert path.stat().st_size > 0
     with Image.open(path) as im:
         assert im.format == "PNG"
-        assert im.size == (1600, 480)  # figsize (16, 4.8) at 100 dpi: matplotlib made it
+        assert im.size == (2600, 480)  # figsize (26, 4.8) at 100 dpi, five panels: matplotlib made it
         assert im.info.get("Software", "").startswith("Matplotlib")
 
 
