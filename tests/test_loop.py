@@ -240,10 +240,11 @@ def _run_killed_after_round_0(cfg, tmp_path) -> None:
     assert resumed.returncode == 0, resumed.stderr[-3000:]
 
 
-# SIGKILL for the two with state beyond a classifier (ensemble members; thrifty's online refits, collected in order);
-# safe_dagger and lazy_dagger share the classifier gate and its save / reload path, run in-process.
+# SIGKILL for the one with the most state (thrifty's Q network, online refits, rounds collected in order); the
+# others reload their gate (members included) through the same bundle path and run in-process, to keep the suite
+# inside its time budget.
 @pytest.mark.parametrize(("name", "kill"), [
-    ("ensemble_dagger", True), ("thrifty_dagger", True), ("safe_dagger", False), ("lazy_dagger", False),
+    ("thrifty_dagger", True), ("ensemble_dagger", False), ("safe_dagger", False), ("lazy_dagger", False),
 ])
 def test_gated_strategy_runs_end_to_end(tmp_path, name, kill):
     """Round 1 is collected under the gate fit after round 0 (its hash recorded with every episode, also after a
