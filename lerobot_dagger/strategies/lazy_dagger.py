@@ -7,8 +7,9 @@ falls below τ_auto < τ_sup. While the expert supervises, its executed arm-join
 (`noise_std`, rad; grippers untouched), widening the states the labels cover; the stored labels are clean.
 
 Fit (`fit_gate`): τ_sup is the (1 − `unsafe_fraction`) quantile of the new policy's discrepancy on the
-aggregate's labelled frames, unless set (`tau_sup`); τ_auto = `auto_ratio` · τ_sup unless set (`tau_auto`; the
-reference code's relative τ_auto is 0.25). `gate_score` = P(unsafe).
+aggregate's labelled frames, unless set (`tau_sup`); τ_auto = `auto_ratio` · τ_sup unless set (`tau_auto`). The
+thresholds here are L2 distances; the reference code's relative τ_auto of 0.25 applies to squared distances, i.e.
+0.5 in these units (the default). `gate_score` = P(unsafe).
 """
 
 from __future__ import annotations
@@ -30,8 +31,8 @@ from lerobot_dagger.strategies.gated import GatedConfig, GatedStrategy, classifi
 class LazyDAggerConfig(GatedConfig):
     # τ_sup's fit: fraction of labelled frames above it (ignored when `tau_sup` is set).
     unsafe_fraction: float = 0.2
-    # τ_auto = auto_ratio · τ_sup (ignored when `tau_auto` is set).
-    auto_ratio: float = 0.25
+    # τ_auto = auto_ratio · τ_sup (ignored when `tau_auto` is set); 0.5 = the reference's 0.25 on squared distances.
+    auto_ratio: float = 0.5
     # Fixed thresholds instead of the fit (L2 over the 14 action dims); None = fit from data.
     tau_sup: float | None = None
     tau_auto: float | None = None
