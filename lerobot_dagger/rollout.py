@@ -195,8 +195,10 @@ def _signals(strategy: Strategy, obs: dict, policy: PolicyRunner | None, doubt: 
         return None
     keys = strategy.gate.feature_keys if strategy.gate is not None else []
     features = features_of(schema.observation_to_frame(obs, {k: {} for k in keys}), keys) if keys else None
-    value = float(doubt.doubt(policy.frames(obs))[0]) if doubt is not None else float("nan")
-    return StepSignals(features=features, doubt=value)
+    frames = policy.frames(obs)
+    value = float(doubt.doubt(frames)[0]) if doubt is not None else float("nan")
+    fresh = policy.first_actions(frames)[0] if strategy.gate is not None else None
+    return StepSignals(features=features, doubt=value, fresh_action=fresh)
 
 
 @dataclass(frozen=True)

@@ -84,6 +84,10 @@ def test_lazy_dagger_hysteresis_holds_between_tau_auto_and_tau_sup(unsafe_where_
     assert executed[6] == 0 and executed[13] == 0 and np.abs(executed).max() > 0  # noisy arms, grippers untouched
     assert s.decide(_near(0.05), A, _signals(-2.0)).source == ControlSource.POLICY  # below τ_auto: hand back
     assert s.episode_stats()["switches_to_expert"] == 1 and s.episode_stats()["switches_back"] == 1
+    # Under the expert, the hand-back compares the action the learner would plan now, not a stale queued one.
+    assert s.decide(_near(0.2), A, _signals(2.0)).source == ControlSource.EXPERT
+    fresh = StepSignals(features=np.array([-2.0, 0.0], np.float32), fresh_action=_near(0.05))
+    assert s.decide(_near(0.3), A, fresh).source == ControlSource.POLICY
 
 
 def _thrifty_gate(delta: float = 0.01, beta_risk: float = 0.5) -> GateBundle:

@@ -97,10 +97,13 @@ class StepSignals:
     Attributes:
         features: (F,) float32 gate input, the observation's `GateBundle.feature_keys` concatenated.
         doubt: the learner's doubt at this state (`gating.doubt`), NaN when the strategy uses none.
+        fresh_action: (14,) the first action of a chunk the learner would plan at this state, what it executes on
+            taking control (the proposal may be a queued action planned steps earlier); None where not computed.
     """
 
     features: np.ndarray | None
     doubt: float = float("nan")
+    fresh_action: np.ndarray | None = None
 
 
 class Strategy(abc.ABC):

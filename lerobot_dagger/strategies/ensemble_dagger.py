@@ -61,6 +61,7 @@ class EnsembleDAggerConfig(GatedConfig):
 class EnsembleDAggerStrategy(GatedStrategy):
     def decide(self, policy_action, expert_action, signals=None):
         doubt = signals.doubt
-        if doubt > self.thresholds["chi"] or action_discrepancy(policy_action, expert_action) > self.thresholds["tau"]:
+        far = action_discrepancy(self.learner_action(policy_action, signals), expert_action) > self.thresholds["tau"]
+        if doubt > self.thresholds["chi"] or far:
             return self.expert(doubt)
         return self.learner(doubt)

@@ -10,7 +10,9 @@ one the learner gets wrong, the ground truth of the gate's per-round accuracy / 
 
 Frames under the expert because the gate fired are interventions (`intervention=True`, `segment=RECOVERY`) and
 labels; the learner's frames keep its own actions (as `hg_dagger`). `gate_score` holds each strategy's gate
-signal (its docstring says which).
+signal (its docstring says which). While the expert is in control, the learner's action compared with the expert's
+is the first action of a chunk it would plan at the state (`StepSignals.fresh_action`, what it executes on taking
+back control, and what the gates are fit on), not a queued action planned steps before the takeover.
 """
 
 from __future__ import annotations
@@ -66,6 +68,12 @@ class GatedStrategy(Strategy):
         self.rng = rng
         self.expert_in_control = False
         self.stats = {"steps": 0, "steps_gated": 0, "switches_to_expert": 0, "switches_back": 0}
+
+    def learner_action(self, policy_action, signals) -> np.ndarray:
+        """The learner's action to compare with the expert's: its proposal while it acts, else the fresh one."""
+        if self.expert_in_control and signals is not None and signals.fresh_action is not None:
+            return signals.fresh_action
+        return policy_action
 
     def expert(self, score: float, reason: str | None = None) -> Decision:
         """The expert acts and labels (the gate fired or holds); `reason` names the trigger on a switch."""

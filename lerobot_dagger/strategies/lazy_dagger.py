@@ -70,9 +70,8 @@ class LazyDAggerStrategy(GatedStrategy):
     def decide(self, policy_action, expert_action, signals=None):
         p = classifier_score(self.gate, signals.features)
         if self.expert_in_control:
-            if action_discrepancy(policy_action, expert_action) < self.thresholds["tau_auto"]:
-                return self.learner(p)
-            return self.expert(p)
+            gap = action_discrepancy(self.learner_action(policy_action, signals), expert_action)
+            return self.learner(p) if gap < self.thresholds["tau_auto"] else self.expert(p)
         return self.expert(p) if p > self.config.decision else self.learner(p)
 
     def execute(self, decision, policy_action, expert_action):

@@ -83,11 +83,12 @@ class ThriftyDAggerStrategy(GatedStrategy):
 
     def decide(self, policy_action, expert_action, signals=None):
         novelty = signals.doubt
-        q = predict(self.gate.nets["q"], signals.features[None], np.asarray(policy_action, np.float32)[None])[0]
+        action = np.asarray(self.learner_action(policy_action, signals), np.float64)
+        q = predict(self.gate.nets["q"], signals.features[None], action.astype(np.float32)[None])[0]
         risk = 1.0 - float(q)
         th = self.thresholds
         if self.expert_in_control:
-            agree = float(np.sum((np.asarray(policy_action, np.float64) - expert_action) ** 2)) < th["agree_sq"]
+            agree = float(np.sum((action - expert_action) ** 2)) < th["agree_sq"]
             return self.learner(novelty) if agree and risk <= th["beta_back"] else self.expert(novelty)
         self.novelty.observe(novelty)
         self.risk.observe(risk)
