@@ -7,8 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
-from fixtures import env_episodes, resumed_dataset
+from fixtures import PLAIN_FEATURES, env_episodes, plain_dataset, resumed_dataset
 
 from lerobot_dagger import cli
 from lerobot_dagger.errors import ConfigError
@@ -61,12 +62,19 @@ def test_record_train_collect_eval(tmp_path, capsys):
     (["record-demos", "--collection.num_envs=0"], "collection.num_envs=0 is invalid"),
     (["record-demos", "--demos.execution_noise_std=-1"], "execution_noise_std"),
     (["record-demos", "--scene.task=cube"], "Unknown task 'cube'"),
+    (["record-demos", "--cost.trajectory_factor=0"], "cost.trajectory_factor=0"),
 ])
 def test_bad_parameters_are_refused_before_anything_is_written(tmp_path, argv, match):
     root = tmp_path / "never"
     with pytest.raises(ConfigError, match=match):
         cli.main([*argv, f"--root={root}"])
     assert not root.exists()
+
+
+def test_collect_with_a_gated_strategy_needs_its_gate(tmp_path):
+    root = plain_dataset(tmp_path / "ds", PLAIN_FEATURES, 1, np.random.default_rng(0), length=3)
+    with pytest.raises(ConfigError, match="needs --gate"):
+        cli.main(["collect", f"--root={root}", "--checkpoint=ckpt", "--strategy.type=safe_dagger"])
 
 
 def test_info_cli(tmp_path):
