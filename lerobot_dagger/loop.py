@@ -165,8 +165,9 @@ def _run_round(cfg: RunConfig, out: Path, r: int, checkpoint: str | None, gate: 
     if gated:
         t1 = time.perf_counter()
         new_gate = _fit_gate(cfg, out, r, checkpoint, gate)
-        gate_row |= {"gate_fit_seconds": round(time.perf_counter() - t1, 2),
-                     "gate_next": GateBundle.load(new_gate).thresholds, "gate_fit": GateBundle.load(new_gate).metrics}
+        fitted = GateBundle.load(new_gate)
+        gate_row |= {"gate_fit_seconds": round(time.perf_counter() - t1, 2), "gate_next": fitted.thresholds,
+                     "gate_fit": fitted.metrics}
     ev = evaluate(checkpoint, cfg.scene, cfg.eval, seed=cfg.seed)
     row = {
         "run": out.name, "strategy": cfg.strategy.type, "round": r, "round_strategy": strategy.type, **ev.as_dict(),

@@ -197,7 +197,8 @@ def _signals(strategy: Strategy, obs: dict, policy: PolicyRunner | None, doubt: 
     features = features_of(schema.observation_to_frame(obs, {k: {} for k in keys}), keys) if keys else None
     frames = policy.frames(obs)
     value = float(doubt.doubt(frames)[0]) if doubt is not None else float("nan")
-    fresh = policy.first_actions(frames)[0] if strategy.gate is not None else None
+    # Only a hand-back decision reads it: one more forward per step while the expert is in control, none otherwise.
+    fresh = policy.first_actions(frames)[0] if getattr(strategy, "expert_in_control", False) else None
     return StepSignals(features=features, doubt=value, fresh_action=fresh)
 
 

@@ -28,7 +28,7 @@ from lerobot_dagger.schema import ControlSource, Segment
 from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, require
 
 
-def require_rate(value, name: str, *, closed: bool = False) -> None:
+def require_rate(value, name: str) -> None:
     ok = isinstance(value, (int, float)) and math.isfinite(value) and 0 < value < 1
     require(ok, f"strategy.{name}={value!r} is invalid; expected a fraction in (0, 1)")
 
