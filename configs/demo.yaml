@@ -40,7 +40,7 @@ strategy:
 train:
   steps: 600
   batch_size: 32
-  warm_start: true
+  mode: finetune
   # Cosine decay from the policy's optimizer_lr (peak_lr = optimizer_lr) to decay_lr; warm-started rounds with
   # fewer steps get the schedule scaled to their own length.
   scheduler:

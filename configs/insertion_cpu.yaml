@@ -46,7 +46,7 @@ strategy:
 train:
   steps: 3000
   batch_size: 32
-  warm_start: true
+  mode: finetune
   # Cosine decay from the policy's optimizer_lr (peak_lr = optimizer_lr) to decay_lr; warm-started rounds with
   # fewer steps get the schedule scaled to their own length.
   scheduler:
@@ -55,7 +55,7 @@ train:
     num_decay_steps: 3000
     peak_lr: 0.001
     decay_lr: 1.0e-05
-  warm_start_steps: 1500
+  round_steps: 1500
   log_freq: 200
   view:
     mode: weighted

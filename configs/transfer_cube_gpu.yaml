@@ -28,6 +28,6 @@ train:
   steps: 20000
   batch_size: 8
   num_workers: 4
-  warm_start: true
+  mode: finetune
   view:
     mode: weighted

@@ -20,7 +20,9 @@ from lerobot_dagger.errors import ConfigError
 #: Observation types a scene records (`envs` also has "pixels", which has no joint state for the policy).
 OBS_TYPES = ("state", "pixels_agent_pos")
 #: Training view modes (`TrainingViewConfig.mode`).
-VIEW_MODES = ("all", "labels", "weighted")
+VIEW_MODES = ("all", "labels", "weighted", "all_weighted")
+#: How the loop trains rounds >= 1 (`TrainSettings.mode`).
+TRAIN_MODES = ("finetune", "retrain", "residual")
 
 
 def _require(ok: bool, name: str, value, expected: str) -> None:
@@ -179,6 +181,8 @@ class TrainingViewConfig:
             of `intervention` inside an episode, as CR-DAgger oversamples correction starts; frame 0 of an
             episode is never an onset: nothing was being corrected), and, if `recency_decay` is set, a factor
             `recency_decay ** (newest_round - round)` per episode (newest round in the training set = 1).
+        "all_weighted": every frame with the targets of "all" (no masks), the onset windows weighted as in
+            "weighted": a residual head's data, where frames without a correction are zero-residual labels.
     """
 
     # One of VIEW_MODES.
@@ -208,7 +212,14 @@ class TrainingViewConfig:
     @property
     def masks_unlabeled(self) -> bool:
         """True when targets outside the labelled run are padding (modes "labels" and "weighted")."""
-        return self.mode != "all"
+        return self.mode in ("labels", "weighted")
+
+
+def default_residual() -> PreTrainedConfig:
+    """The residual head of `--train.mode=residual` on an ACT base (CR-DAgger's reference sizes)."""
+    from lerobot_dagger.policies.act_residual.configuration_act_residual import ACTResidualConfig
+
+    return ACTResidualConfig(device="cpu", push_to_hub=False)
 
 
 @dataclass
@@ -219,10 +230,15 @@ class TrainSettings:
     steps: int = 3000
     batch_size: int = 32
     view: TrainingViewConfig = field(default_factory=TrainingViewConfig)
-    # The loop: start round r from round r-1's weights (False: from scratch every round).
-    warm_start: bool = True
-    # Steps of a warm-started training (fine-tuning on the aggregate); None = `steps`.
-    warm_start_steps: int | None = None
+    # How the loop trains rounds >= 1 on the aggregate (one of TRAIN_MODES): "finetune" starts round r from round
+    # r-1's weights; "retrain" trains from scratch every round; "residual" keeps round 0's policy frozen as the base
+    # and trains only a residual head (`residual`) on the correction rounds 1..r (CR-DAgger).
+    mode: str = "finetune"
+    # Steps of a round >= 1 under "finetune" / "residual"; None = `steps`.
+    round_steps: int | None = None
+    # The residual head of "residual" rounds: a `<policy.type>_residual` policy config (`lerobot_dagger.policies`);
+    # its `base_path` is set by the loop. Its own optimizer / LR presets apply, not `scheduler`.
+    residual: PreTrainedConfig = field(default_factory=default_residual)
     # LR schedule instead of the policy's preset (ACT: constant LR), e.g. `type: cosine_decay_with_warmup`
     # (LeRobot's config classes; a schedule longer than the training is scaled to its steps by LeRobot).
     scheduler: LRSchedulerConfig | None = None
@@ -240,8 +256,9 @@ class TrainSettings:
         for name in ("steps", "batch_size"):
             value = getattr(self, name)
             _require(_is_int(value) and value >= 1, f"train.{name}", value, "an integer >= 1")
-        ws = self.warm_start_steps
-        _require(ws is None or (_is_int(ws) and ws >= 1), "train.warm_start_steps", ws, "None or an integer >= 1")
+        rs = self.round_steps
+        _require(rs is None or (_is_int(rs) and rs >= 1), "train.round_steps", rs, "None or an integer >= 1")
+        _require(self.mode in TRAIN_MODES, "train.mode", self.mode, f"one of {list(TRAIN_MODES)}")
         _require(
             _is_int(self.num_workers) and self.num_workers >= 0,
             "train.num_workers",
@@ -251,8 +268,8 @@ class TrainSettings:
         _require(_is_int(self.log_freq) and self.log_freq >= 1, "train.log_freq", self.log_freq, "an integer >= 1")
 
     def steps_for(self, warm_started: bool) -> int:
-        """Optimizer steps of a training that starts from a checkpoint (`warm_started`) or from scratch."""
-        return self.warm_start_steps if warm_started and self.warm_start_steps is not None else self.steps
+        """Optimizer steps of a round >= 1 under "finetune" / "residual" (`warm_started`) or from scratch."""
+        return self.round_steps if warm_started and self.round_steps is not None else self.steps
 
 
 @dataclass

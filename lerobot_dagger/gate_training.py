@@ -44,7 +44,7 @@ def train_members(strategy: GatedConfig, *, dataset_root: Path, train_dir: Path,
                   rounds: list[int], repo_id: str, seed: int, previous_gate: str | None) -> list[str]:
     """Checkpoints of the ensemble's members 1..K−1 of this round (member 0 is the round's policy)."""
     episodes = training_episodes(dataset_root, rounds)
-    previous = GateBundle.load(previous_gate).members if previous_gate and settings.warm_start else []
+    previous = GateBundle.load(previous_gate).members if previous_gate and settings.mode == "finetune" else []
     members = []
     for k in range(1, strategy.doubt_settings.members):
         member_seed = seed * 1000 + k

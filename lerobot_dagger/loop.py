@@ -2,8 +2,9 @@
 
 Round 0 records `initial_demos` expert demonstrations; rounds 1..K roll out the current policy under the
 strategy (`bc` records more demonstrations instead: the baseline at an equal label budget). All rounds go into
-one LeRobotDataset (`output_dir/dataset`, round index per episode); each round trains on rounds 0..r, warm-started
-from round r-1's checkpoint or from scratch, and is evaluated on held-out seeds (the same seeds every round).
+one LeRobotDataset (`output_dir/dataset`, round index per episode); each round trains on rounds 0..r, fine-tuned
+from round r-1's checkpoint or from scratch, or trains a residual head on a frozen round-0 base
+(`--train.mode`, `_round_training`), and is evaluated on held-out seeds (the same seeds every round).
 
 The config composes the stage settings of `config`: `scene`, `collection`, `train`, `eval`.
 
@@ -24,6 +25,7 @@ disjoint from every collection seed.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import shutil
@@ -35,6 +37,7 @@ import draccus
 import lerobot.policies  # noqa: F401  (registers the `act`, `diffusion`, ... policy config types for draccus)
 from lerobot.configs.policies import PreTrainedConfig
 
+import lerobot_dagger.policies  # noqa: F401  (registers `act_residual` / `diffusion_residual`)
 from lerobot_dagger.collection import MAX_EPISODES_PER_ROUND, collect_round, collection_seed
 from lerobot_dagger.config import (
     CollectionSettings,
@@ -99,6 +102,15 @@ class RunConfig:
             raise ConfigError(f"seed={self.seed!r} is invalid; expected an integer >= 0")
         for part in (self.scene, self.collection, self.cost, self.train, self.eval, self.demos, self.strategy):
             part.validate()
+        if self.train.mode == "residual":
+            expected = f"{self.policy.type}_residual"
+            if self.train.residual.type != expected:
+                raise ConfigError(f"train.residual.type={self.train.residual.type!r} is invalid for policy.type="
+                                  f"{self.policy.type!r}; expected {expected!r} (--train.mode=residual)")
+            if self.strategy.doubt_settings is not None:
+                raise ConfigError(f"strategy.type={self.strategy.type!r} estimates doubt from the policy's dropout or "
+                                  f"ensemble, which a residual head on a frozen base does not have; "
+                                  f"--train.mode=residual takes strategies without doubt (e.g. hg_dagger)")
 
 
 def save_config(cfg: RunConfig, path: Path) -> None:
@@ -135,9 +147,30 @@ def _completed_metrics(metrics_path: Path, progress: dict) -> tuple[int, float]:
     return last.get("cumulative_expert_labels", 0), last.get("cumulative_expert_cost", 0.0)
 
 
-def _run_round(cfg: RunConfig, out: Path, r: int, checkpoint: str | None, gate: str | None, live):
+def _round_training(cfg: RunConfig, r: int, checkpoint: str | None, base: str | None) -> dict:
+    """`train_policy`'s policy, settings, rounds and warm start for round `r` under `cfg.train.mode`.
+
+    finetune: rounds 0..r from round r-1's weights (`round_steps`); retrain: rounds 0..r from scratch; residual:
+    round 0 trains the base, later rounds a fresh residual head on the frozen base (round 0's checkpoint) over the
+    correction rounds 1..r, every frame counted (zero-residual labels where nothing was corrected) with the view's
+    onset windows oversampled, for `round_steps` steps under the head's own optimizer and LR presets.
+    """
+    train = cfg.train
+    if r == 0 or train.mode == "retrain":
+        return dict(policy=cfg.policy, settings=train, rounds=list(range(r + 1)), init_from=None)
+    if train.mode == "finetune":
+        return dict(policy=cfg.policy, settings=train, rounds=list(range(r + 1)), init_from=checkpoint)
+    residual = dataclasses.replace(train.residual, base_path=str(base), base_files={}, device=cfg.policy.device)
+    view = dataclasses.replace(train.view, mode="all_weighted", recency_decay=None)
+    settings = dataclasses.replace(train, steps=train.steps_for(True), scheduler=None, relative_actions=False,
+                                   view=view)
+    return dict(policy=residual, settings=settings, rounds=list(range(1, r + 1)), init_from=None)
+
+
+def _run_round(cfg: RunConfig, out: Path, r: int, checkpoint: str | None, gate: str | None, live,
+               base: str | None = None):
     """Collect, train and evaluate round `r` (and fit a gated strategy's next gate); returns (the round's metrics
-    without labels so far, checkpoint, gate folder or None)."""
+    without labels so far, checkpoint, gate folder or None). `base`: round 0's checkpoint (residual rounds)."""
     strategy = cfg.demos if r == 0 else cfg.strategy
     n = cfg.initial_demos if r == 0 else cfg.episodes_per_round
     gated = isinstance(cfg.strategy, GatedConfig)
@@ -154,9 +187,8 @@ def _run_round(cfg: RunConfig, out: Path, r: int, checkpoint: str | None, gate: 
         shutil.rmtree(train_dir)
     t0 = time.perf_counter()
     result = train_policy(
-        out / "dataset", repo_id=f"local/{out.name}", policy=cfg.policy, output_dir=train_dir, settings=cfg.train,
-        rounds=list(range(r + 1)), init_from=checkpoint if (cfg.train.warm_start and checkpoint) else None,
-        seed=cfg.seed,
+        out / "dataset", repo_id=f"local/{out.name}", output_dir=train_dir, seed=cfg.seed,
+        **_round_training(cfg, r, checkpoint, base),
     )
     train_seconds = time.perf_counter() - t0
     checkpoint = str(result.checkpoint_dir)
@@ -211,7 +243,7 @@ def run(cfg: RunConfig) -> Path:
                 gate = gates[str(r)] = _fit_gate(cfg, out, r, checkpoint, None)
                 _write_progress(out, progress)
             continue
-        row, checkpoint, gate = _run_round(cfg, out, r, checkpoint, gate, live)
+        row, checkpoint, gate = _run_round(cfg, out, r, checkpoint, gate, live, progress["checkpoints"].get("0"))
         cumulative_labels += row["expert_labels"]
         cumulative_cost += row["expert_cost"]
         row = {**row, "cumulative_expert_labels": cumulative_labels, "cumulative_expert_cost": cumulative_cost}

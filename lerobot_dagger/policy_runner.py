@@ -26,6 +26,8 @@ class PolicyRunner:
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
+        import lerobot_dagger.policies  # noqa: F401  (checkpoints of the plugin's own policy types load too)
+
         path = resolve_checkpoint(checkpoint)
         self.path = path
         self._torch = torch

@@ -167,7 +167,7 @@ def train_policy(
             `push_to_hub` is forced to False. Its `device` decides where training runs.
         output_dir: run folder; must not exist. Checkpoints go to `<output_dir>/checkpoints/<step>/`.
         settings: steps (`settings.steps_for(init_from is not None)`), batch size, view, scheduler, relative
-            actions, workers, logging (`config.TrainSettings`; `warm_start` is the loop's business).
+            actions, workers, logging (`config.TrainSettings`; `mode` is the loop's business).
         repo_id: the dataset's repo id (a label; nothing is fetched).
         rounds: train only on episodes whose `dagger_round` is in this list; None = all episodes.
         init_from: warm start: a checkpoint (anything `checkpoints.resolve_checkpoint` accepts). Weights and

@@ -9,8 +9,9 @@
   the nearest label of the run (like LeRobot's episode-end padding), never an autonomous action.
 * `WeightedFrameSampler` replaces `EpisodeAwareSampler`: per-frame weights (`frame_weights`: 0 for frames without
   a label in the "labels" / "weighted" modes, ×`onset_weight` within `onset_window` steps after each correction
-  onset, a recency factor per round), deterministic from `(seed, epoch)`, with the same `__iter__` / `__len__` /
-  `set_epoch` / `state_dict` / `load_state_dict` interface the trainer uses (resume included).
+  onset in "weighted" / "all_weighted", a recency factor per round), deterministic from `(seed, epoch)`, with
+  the same `__iter__` / `__len__` / `set_epoch` / `state_dict` / `load_state_dict` interface the trainer uses
+  (resume included).
 
 The policies stay stock `act` / `diffusion`; `training.train_policy` puts these in place of the trainer's own
 (`lerobot_compat.trainer`).
@@ -84,7 +85,8 @@ def frame_weights(
 
     Returns:
         (N,) float64 weights >= 0 (unnormalized): "all" 1; "labels" 1 on labelled frames else 0; "weighted"
-        the "labels" weights × `onset_weight` in the onset windows × recency factor.
+        the "labels" weights × `onset_weight` in the onset windows × recency factor; "all_weighted" 1 ×
+        `onset_weight` in the onset windows.
     """
     n = len(ep_start)
     w = np.ones(n, dtype=np.float64)
@@ -92,9 +94,9 @@ def frame_weights(
         if expert_labeled is None:
             raise DatasetMismatchError(f"mode={config.mode!r} needs the per-frame column {EXPERT_LABELED!r}")
         w *= expert_labeled.astype(bool)
-    if config.mode == "weighted":
+    if config.mode in ("weighted", "all_weighted"):
         if intervention is None:
-            raise DatasetMismatchError(f"mode='weighted' needs the per-frame column {INTERVENTION!r}")
+            raise DatasetMismatchError(f"mode={config.mode!r} needs the per-frame column {INTERVENTION!r}")
         onset = np.flatnonzero(_onsets(intervention.astype(bool), ep_start))
         in_window = np.zeros(n, dtype=bool)
         for k in range(config.onset_window):  # overlapping windows count once (max, not product)
@@ -246,7 +248,7 @@ class TrainingView(torch.utils.data.Dataset):
                 )
             self.label_start, self.label_end = _runs(self.expert_labeled, self.ep_start, self.ep_end)
             # Fail here, not later inside train() when the sampler is built.
-            needs = [INTERVENTION] if self.config.mode == "weighted" else []
+            needs = [INTERVENTION] if self.config.mode in ("weighted", "all_weighted") else []
             needs += [DAGGER_ROUND] if self.config.recency_decay is not None else []
             lacking = [k for k in needs if k not in self._columns]
             if lacking:

@@ -129,7 +129,7 @@ def tiny_run_config(out: Path | None, *, scene=None, collection=None, train=None
         output_dir=out, scene=scene or SceneSettings(episode_length=20), collection=collection or CollectionSettings(),
         initial_demos=2, rounds=1, episodes_per_round=2, eval=EvalSettings(episodes=eval_episodes), policy=tiny_act(),
         strategy=DAggerConfig(beta=0.5),
-        train=train or TrainSettings(steps=4, warm_start_steps=3, batch_size=4, log_freq=2, scheduler=cosine),
+        train=train or TrainSettings(steps=4, round_steps=3, batch_size=4, log_freq=2, scheduler=cosine),
     )
     return RunConfig(**(base | overrides))
 

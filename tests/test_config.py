@@ -40,8 +40,8 @@ def test_bad_config_values():
         tiny_run_config(None).validate()
     with pytest.raises(ConfigError, match="initial_demos=0 is invalid"):
         tiny_run_config(Path("/tmp/never"), initial_demos=0).validate()
-    with pytest.raises(ConfigError, match="train.warm_start_steps=0 is invalid"):
-        tiny_run_config(Path("/tmp/never"), train=TrainSettings(warm_start_steps=0)).validate()
+    with pytest.raises(ConfigError, match="train.round_steps=0 is invalid"):
+        tiny_run_config(Path("/tmp/never"), train=TrainSettings(round_steps=0)).validate()
     bad = subprocess.run(
         [sys.executable, "-m", "lerobot_dagger.cli", "run", "--output_dir=/tmp/x", "--strategy.type=dagr"],
         capture_output=True,
@@ -93,8 +93,8 @@ def test_cost_model_prices_queries_and_trajectory_frames():
 
 
 def test_warm_started_trainings_take_their_own_step_count():
-    assert TrainSettings(steps=30, warm_start_steps=7).steps_for(warm_started=True) == 7
-    assert TrainSettings(steps=30, warm_start_steps=7).steps_for(warm_started=False) == 30
+    assert TrainSettings(steps=30, round_steps=7).steps_for(warm_started=True) == 7
+    assert TrainSettings(steps=30, round_steps=7).steps_for(warm_started=False) == 30
     assert TrainSettings(steps=30).steps_for(warm_started=True) == 30
 
 

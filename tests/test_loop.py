@@ -72,7 +72,7 @@ def test_tiny_run_layout_counts_and_labels(tiny_run):
         assert 0.0 <= m["success_ci_low"] <= m["success_rate"] <= m["success_ci_high"] <= 1.0
         assert m["n_eval_episodes"] == 2 and m["train_seconds"] > 0
         assert (Path(m["checkpoint"]) / "model.safetensors").is_file()
-    # Round 0 trains `steps` from scratch; the warm-started round fine-tunes `warm_start_steps`.
+    # Round 0 trains `steps` from scratch; the warm-started round fine-tunes `round_steps`.
     assert [m["train_steps"] for m in metrics] == [4, 3]
     for m in metrics:  # the run's LR schedule reached LeRobot's trainer in every round
         train_cfg = json.loads((Path(m["checkpoint"]) / "train_config.json").read_text())
@@ -187,7 +187,7 @@ def test_stock_lerobot_eval_runs_our_env_and_checkpoints(tiny_run, tmp_path):
 def test_insertion_preset_runs_end_to_end_at_tiny_size(tmp_path):
     """The measured insertion setting (expert options, post-success steps, strategy, view) runs through the loop."""
     overrides = ["--scene.episode_length=15", "--initial_demos=1", "--rounds=1", "--episodes_per_round=1",
-                 "--eval.episodes=1", "--train.steps=2", "--train.warm_start_steps=1", "--train.batch_size=4",
+                 "--eval.episodes=1", "--train.steps=2", "--train.round_steps=1", "--train.batch_size=4",
                  "--policy.dim_model=32", "--policy.dim_feedforward=64", "--policy.n_heads=2",
                  "--policy.n_encoder_layers=1", "--policy.n_vae_encoder_layers=1", "--policy.chunk_size=5",
                  "--policy.n_action_steps=5", f"--output_dir={tmp_path / 'ins'}"]

@@ -1,0 +1,1 @@
+"""The `diffusion_residual` policy type: a residual head on a frozen `diffusion` checkpoint."""
