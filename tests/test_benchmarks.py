@@ -11,6 +11,7 @@ from fixtures import tiny_run_config
 
 from lerobot_dagger.config import SceneSettings, TrainSettings
 from lerobot_dagger.loop import save_config
+from lerobot_dagger.policies.residual.base_checkpoint import file_hashes
 from lerobot_dagger.provenance import read_episode_table
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
@@ -43,3 +44,27 @@ def test_bc_scaling_nested_demos_rows_and_plot(tmp_path, capsys):
     assert bc_scaling.main(args) == 0
     assert len((out / "bc_scaling.jsonl").read_text().splitlines()) == 2
     assert "seed" in capsys.readouterr().out
+
+
+def test_residual_benchmark_arms_share_the_data_rows_and_plot(tmp_path, capsys):
+    residual = _script("residual")
+    preset = tmp_path / "tiny.json"
+    save_config(tiny_run_config(None, scene=SceneSettings(episode_length=12)), preset)
+    out = tmp_path / "out"
+    args = ["--config_path", str(preset), "--demos", "1", "--episodes", "1", "--eval-episodes", "2",
+            "--overhead-calls", "3", "--out", str(out)]
+    assert residual.main(args) == 0
+    rows = [json.loads(line) for line in (out / "residual_2.jsonl").read_text().splitlines()]
+    assert [r["policy"] for r in rows] == ["base", "base, re-planning every 5", "finetune", "retrain", "residual"]
+    assert all(r["n_eval_episodes"] == 2 for r in rows)
+    tables = {arm: read_episode_table(out / arm / "dataset") for arm in residual.ARMS}
+    for table in tables.values():  # round 1 collected once, by the finetune run's base, and reused by the others
+        assert table[["dagger_round", "seed"]].equals(tables["finetune"][["dagger_round", "seed"]])
+        assert all("/finetune/" in p for p in table.loc[table.dagger_round == 1, "checkpoint_path"])
+    config = json.loads((Path(rows[-1]["checkpoint"]) / "config.json").read_text())
+    assert config["type"] == "act_residual"
+    assert config["base_files"] == file_hashes(rows[0]["checkpoint"])  # the head sits on the shared round-0 base
+    assert json.loads((out / "overhead.json").read_text())["residual_chunk_ms"] > 0
+    assert (out / "residual_2.png").stat().st_size > 0
+    assert residual.main(args) == 0  # a second call reuses the runs and the rows
+    assert "overhead" in capsys.readouterr().out
