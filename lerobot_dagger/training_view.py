@@ -28,7 +28,7 @@ import torch
 from lerobot_dagger.config import TrainingViewConfig
 from lerobot_dagger.errors import ConfigError, DatasetMismatchError
 from lerobot_dagger.relative_actions import relative_action_stats
-from lerobot_dagger.schema import ACTION, DAGGER_ROUND, EXPERT_LABELED, INTERVENTION
+from lerobot_dagger.schema import ACTION, CONTROL_SOURCE, DAGGER_ROUND, EXPERT_LABELED, INTERVENTION, ControlSource
 
 
 def _runs(flags: np.ndarray, ep_start: np.ndarray, ep_end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -53,6 +53,14 @@ def _runs(flags: np.ndarray, ep_start: np.ndarray, ep_end: np.ndarray) -> tuple[
     run_start = np.where(flags, run_start, idx)
     run_end = np.where(flags, run_end, idx)
     return run_start, run_end
+
+
+def _next_flagged(flags: np.ndarray, ep_end: np.ndarray) -> np.ndarray:
+    """(N,) int64: the first row j >= i of frame i's episode with `flags[j]`, or the episode's end if none."""
+    n = len(flags)
+    idx = np.where(flags, np.arange(n, dtype=np.int64), n)
+    nxt = np.minimum.accumulate(idx[::-1])[::-1]
+    return np.minimum(nxt, ep_end)
 
 
 def _onsets(intervention: np.ndarray, ep_start: np.ndarray) -> np.ndarray:
@@ -186,7 +194,10 @@ class TrainingView(torch.utils.data.Dataset):
     0-d tensors, `index`/`episode_index`/... 0-d int64, `task` str; for Diffusion with n_obs_steps=2 also
     `observation.state` (2, 14) and `observation.state_is_pad` (2,). In mode "all" the values equal the stock
     ones exactly. In "labels" / "weighted", for the `action` window only: a target at row j of frame i is
-    valid iff j lies in the contiguous `expert_labeled` run containing i (within the episode); other targets
+    valid iff j lies in the contiguous `expert_labeled` run containing i (within the episode) and, where the
+    dataset has `control_source`, no step in [i, j) was executed by the learner (the label at j is then the
+    expert's own continuation from frame i, which an open-loop chunk can follow; under β-mixing the learner's
+    steps in between make later labels corrections of deviations the chunk would not cause); other targets
     are padding (`action_is_pad=True`) and hold the nearest label of the run (clamped, like LeRobot's
     episode-end padding). For an unlabelled frame every target is padding (it is never sampled there).
     With `relative_actions=True` the items are the same and `view.meta.stats["action"]` are the stats of relative
@@ -247,6 +258,10 @@ class TrainingView(torch.utils.data.Dataset):
                     f"{meta.repo_id!r} lacks (features: {sorted(meta.features)})"
                 )
             self.label_start, self.label_end = _runs(self.expert_labeled, self.ep_start, self.ep_end)
+            control = self._columns.get(CONTROL_SOURCE)
+            if control is not None:  # a chunk's target at j counts only if the expert drove every step from i to j
+                policy_acted = control.numpy().reshape(self._n) == int(ControlSource.POLICY)
+                self.label_end = np.minimum(self.label_end, _next_flagged(policy_acted, self.ep_end) + 1)
             # Fail here, not later inside train() when the sampler is built.
             needs = [INTERVENTION] if self.config.mode in ("weighted", "all_weighted") else []
             needs += [DAGGER_ROUND] if self.config.recency_decay is not None else []

@@ -103,8 +103,19 @@ def test_labels_mode_pads_exactly_past_a_short_correction(dataset_root):
     assert torch.equal(item["action"][3], last_label) and torch.equal(item["action"][4], last_label)
     assert not torch.allclose(item["action"][3], autonomous)
     assert torch.equal(stock[off + 10]["action"][3], autonomous)  # what "all" mode (stock) trains on
-    # The β-style labels (15..17 in episode 2, no intervention) are a labelled run of their own.
-    assert view[70 + 15]["action_is_pad"].int().tolist() == [0, 0, 0, 1, 1]
+    # The β-style labels (15..17 in episode 2, the learner in control): each frame's own label only, since the
+    # states after it were reached by the learner's actions, not by the expert's continuation.
+    assert view[70 + 15]["action_is_pad"].int().tolist() == [0, 1, 1, 1, 1]
+
+
+def test_chunk_targets_stop_after_the_first_learner_step(tmp_path):
+    """β-mixing inside a labelled run (expert, learner, expert at 15, 16, 17): a frame's chunk keeps the labels up to
+    and including the first state the learner's action led to."""
+    root = segments_dataset(tmp_path / "beta", episodes=[(30, 1, [(15, 18)], [(15, 16), (17, 18)])])
+    view = TrainingView(stock_dataset(root), TrainingViewConfig(mode="labels"))
+    assert view[15]["action_is_pad"].int().tolist() == [0, 0, 1, 1, 1]
+    assert view[16]["action_is_pad"].int().tolist() == [0, 1, 1, 1, 1]
+    assert view[17]["action_is_pad"].int().tolist() == [0, 1, 1, 1, 1]
 
 
 def test_act_loss_ignores_masked_targets(dataset_root):
