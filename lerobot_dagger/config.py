@@ -47,6 +47,9 @@ class SceneSettings:
     observation_width: int = 640
     # Control steps per episode (50 Hz); the evaluation budget is the same for every strategy.
     episode_length: int = envs.EPISODE_LENGTH
+    # Also observe and record the actuator forces (`observation.effort`, the env's `agent_effort`), e.g. as the
+    # force input of a residual head (`--train.residual.use_effort=true`).
+    effort: bool = False
 
     def validate(self) -> None:
         if self.task not in envs.TASKS:
@@ -65,10 +68,10 @@ class SceneSettings:
 
     def make_env(self):
         """The Gymnasium env of this scene (`lerobot_dagger.envs.make_env`)."""
-        options = {}
+        options = {"effort": True} if self.effort else {}
         if self.obs_type != "state":
-            options = dict(cameras=tuple(self.cameras), observation_height=self.observation_height,
-                           observation_width=self.observation_width)
+            options |= dict(cameras=tuple(self.cameras), observation_height=self.observation_height,
+                            observation_width=self.observation_width)
         return envs.make_env(self.task, obs_type=self.obs_type, max_episode_steps=self.episode_length, **options)
 
     @property
@@ -79,9 +82,11 @@ class SceneSettings:
     def features(self, use_videos: bool = True) -> dict[str, dict]:
         """Recorder features: the observations of this scene plus the DAgger columns."""
         if self.obs_type == "state":
-            return schema.observation_features(envs.get_task(self.task).env_state_dim) | schema.dagger_features()
+            env_dim = envs.get_task(self.task).env_state_dim
+            return schema.observation_features(env_dim, effort=self.effort) | schema.dagger_features()
         cams = dict.fromkeys(self.cameras, (self.observation_height, self.observation_width))
-        return schema.observation_features(None, cams, use_videos=use_videos) | schema.dagger_features()
+        observed = schema.observation_features(None, cams, effort=self.effort, use_videos=use_videos)
+        return observed | schema.dagger_features()
 
 
 @dataclass(frozen=True)

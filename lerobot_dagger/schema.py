@@ -6,6 +6,7 @@ Every DAgger dataset holds, per frame (besides LeRobot's default `timestamp`, `f
 |------------------------|---------|--------|----------------------------------------------------------------------|
 | observation.state      | float32 | (14,)  | joint state (`agent_pos`)                                            |
 | observation.velocity   | float32 | (14,)  | joint velocity (`agent_vel`), only if recorded                       |
+| observation.effort     | float32 | (14,)  | actuator forces (`agent_effort`, N·m / N), only if recorded          |
 | observation.environment_state | float32 | (7,)/(14,) | object poses, only if recorded                            |
 | observation.images.<c> | video   | (H,W,3)| camera `c`, only if recorded                                         |
 | action                 | float32 | (14,)  | the training label: expert/human action where given, else executed  |
@@ -32,6 +33,7 @@ import numpy as np
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 OBS_VELOCITY = "observation.velocity"
+OBS_EFFORT = "observation.effort"
 
 INTERVENTION = "intervention"  # exactly as lerobot-rollout --strategy.type=dagger writes it
 CONTROL_SOURCE = "control_source"
@@ -107,6 +109,7 @@ def observation_features(
     cameras: dict[str, tuple[int, int]] | None = None,
     *,
     velocity: bool = False,
+    effort: bool = False,
     use_videos: bool = True,
 ) -> dict[str, dict]:
     """LeRobot feature specs of the recorded observations.
@@ -115,11 +118,14 @@ def observation_features(
         env_state_dim: size of `observation.environment_state` (7 cube, 14 peg + socket); None to not record it.
         cameras: camera name → (height, width) of recorded images.
         velocity: also record `observation.velocity`.
+        effort: also record `observation.effort` (the env's `agent_effort`).
         use_videos: store images as video (True) or as PNG images inside the parquet files (False).
     """
     features = {OBS_STATE: _vector(ACTION_DIM, list(MOTOR_NAMES))}
     if velocity:
         features[OBS_VELOCITY] = _vector(ACTION_DIM, list(MOTOR_NAMES))
+    if effort:
+        features[OBS_EFFORT] = _vector(ACTION_DIM, list(MOTOR_NAMES))
     if env_state_dim:
         features[OBS_ENV_STATE] = _vector(env_state_dim)
     for cam, (h, w) in (cameras or {}).items():
@@ -131,7 +137,8 @@ def observation_features(
     return features
 
 
-_OBS_SOURCES = {OBS_STATE: "agent_pos", OBS_VELOCITY: "agent_vel", OBS_ENV_STATE: "environment_state"}
+_OBS_SOURCES = {OBS_STATE: "agent_pos", OBS_VELOCITY: "agent_vel", OBS_EFFORT: "agent_effort",
+                OBS_ENV_STATE: "environment_state"}
 
 
 @functools.lru_cache(maxsize=64)
@@ -149,7 +156,8 @@ def _frame_plan(keys: tuple[str, ...]) -> tuple[tuple[str, str, bool], ...]:
 def observation_to_frame(obs: dict, features: dict[str, dict]) -> dict[str, np.ndarray]:
     """Map one env observation (gym-aloha keys) to the LeRobot frame keys present in `features`.
 
-    `observation.state` ← `agent_pos`, `observation.velocity` ← `agent_vel`, `observation.environment_state` ←
+    `observation.state` ← `agent_pos`, `observation.velocity` ← `agent_vel`, `observation.effort` ←
+    `agent_effort`, `observation.environment_state` ←
     `environment_state` (float32), `observation.images.<cam>` ← `pixels[<cam>]` (or `<cam>` for obs_type="pixels";
     uint8 (H, W, 3)). Pure: returns new arrays, never views of `obs`. Keys of `obs` not in `features` are ignored;
     a feature missing from `obs` raises KeyError naming it.

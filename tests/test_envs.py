@@ -326,3 +326,19 @@ def test_envs_modules_have_no_import_cycle_and_no_private_imports():
 
     for node in sorted(graph):
         visit(node)
+
+
+def test_effort_observation_is_the_actuator_forces_in_the_agent_layout():
+    from lerobot_dagger.envs import make_env
+
+    plain = make_env("insertion", obs_type="state")
+    assert "agent_effort" not in plain.reset(seed=0)[0]  # off by default: gym-aloha's observation keys
+    env = make_env("insertion", obs_type="state", effort=True)
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        obs, *_ = env.step(obs["agent_pos"] + 0.05)
+    force = env.unwrapped.data.actuator_force
+    np.testing.assert_array_equal(obs["agent_effort"], np.concatenate([force[0:6], [force[6]], force[8:14],
+                                                                       [force[14]]]))
+    assert np.abs(obs["agent_effort"][:6]).max() > 1.0  # the arm pushes towards its new target
+    assert env.observation_space["agent_effort"].shape == (14,)

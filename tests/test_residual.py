@@ -36,8 +36,9 @@ def residual_run(tmp_path_factory) -> Path:
     """A tiny loop run with `--train.mode=residual`: round 0 trains an ACT base, round 1 a residual head on it."""
     cfg = tiny_run_config(tmp_path_factory.mktemp("res") / "run", strategy=HGDAggerConfig(threshold=0.05, window=1,
                                                                                          release_threshold=0.02))
+    cfg.scene.effort = True  # the head also sees the actuator forces
     cfg.train.mode = "residual"
-    cfg.train.residual = ACTResidualConfig(hidden_dims=[16, 16], device="cpu", push_to_hub=False)
+    cfg.train.residual = ACTResidualConfig(hidden_dims=[16, 16], use_effort=True, device="cpu", push_to_hub=False)
     return run(cfg)
 
 
@@ -47,7 +48,7 @@ def _checkpoints(out: Path) -> tuple[Path, Path]:
 
 
 def _obs(frame: pd.Series) -> dict[str, torch.Tensor]:
-    keys = ("observation.state", "observation.environment_state")
+    keys = ("observation.state", "observation.environment_state", "observation.effort")
     return {k: torch.tensor(np.asarray(frame[k], dtype=np.float32))[None] for k in keys}
 
 
@@ -66,7 +67,11 @@ def test_residual_rounds_train_a_head_on_the_frozen_round0_base(residual_run):
     assert config["type"] == "act_residual" and Path(config["base_path"]) == base
     assert config["base_files"] == file_hashes(base)  # the base on disk is the one the head was trained on
     policy = ACTResidualPolicy.from_pretrained(residual)
-    assert {k.split(".")[0] for k in policy.state_dict()} == {"head"}  # only the head is saved
+    # only the head is saved, with the effort input's normalization (the base never saw effort)
+    assert {k.split(".")[0] for k in policy.state_dict()} == {"head", "effort_mean", "effort_std"}
+    stats = json.loads((residual_run / "dataset/meta/stats.json").read_text())["observation.effort"]
+    np.testing.assert_allclose(policy.effort_mean.numpy(), stats["mean"], rtol=1e-5)
+    assert policy.head[0].in_features == 14 + 7 + 14 + 5 * 14  # state, cube pose, effort, the base's 5 actions
     assert not any(p.requires_grad for p in policy.base.parameters())
     saved = ACTResidualPolicy.from_pretrained(residual)  # a second load predicts the same
     frame = data_frames(residual_run / "dataset").iloc[0]
@@ -133,6 +138,8 @@ def test_bad_bases_and_settings_are_refused(residual_run, tmp_path):
         ACTResidualPolicy(ACTResidualConfig(base_path=str(residual), device="cpu"))
     with pytest.raises(ConfigError, match="n_action_steps=6 is invalid; expected an integer in \\[1, horizon=5\\]"):
         ACTResidualConfig(n_action_steps=6, device="cpu")
+    with pytest.raises(ConfigError, match="use_effort=True needs 'observation.effort' among the inputs"):
+        ACTResidualPolicy(ACTResidualConfig(base_path=str(base), use_effort=True, device="cpu"))
     with pytest.raises(ConfigError, match="horizon=9 is invalid; the base predicts 5 actions"):
         ACTResidualPolicy(ACTResidualConfig(base_path=str(base), horizon=9, n_action_steps=9, device="cpu"))
     # a residual whose base changed after training: the error names the file

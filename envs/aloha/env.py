@@ -60,6 +60,9 @@ class AlohaEnv(gym.Env):
             same ranges anyway); 'error' raises. NaN/inf actions always raise.
         shadows, reflections, multisampling: render quality; off by default for speed.
         mesh_cell: render-only mesh simplification cell in metres (0: full meshes); see `RenderSettings`.
+        effort: add `agent_effort` (14,) to the 'state' and 'pixels_agent_pos' observations: the actuator forces
+            after the last physics step in the agent layout (arm joints N·m, the left finger of each gripper N),
+            the force input of a residual head (CR-DAgger's force channel).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
@@ -77,6 +80,7 @@ class AlohaEnv(gym.Env):
         reflections: bool = False,
         multisampling: bool = False,
         mesh_cell: float = RenderSettings.mesh_cell,
+        effort: bool = False,
     ):
         super().__init__()
         self.task = get_task(task)
@@ -96,6 +100,7 @@ class AlohaEnv(gym.Env):
         self.cameras = cameras
         self.render_mode = render_mode
         self.out_of_range = out_of_range
+        self.effort = bool(effort)
         self.observation_height, self.observation_width = int(observation_height), int(observation_width)
 
         self.model = load_model(self.task.mjcf)
@@ -122,12 +127,13 @@ class AlohaEnv(gym.Env):
         vec = spaces.Box(-np.inf, np.inf, shape=(ACTION_DIM,), dtype=np.float64)
         image = spaces.Box(0, 255, shape=(self.observation_height, self.observation_width, 3), dtype=np.uint8)
         pixels = spaces.Dict(dict.fromkeys(self.cameras, image))
+        effort = {"agent_effort": vec} if self.effort else {}
         if self.obs_type == "state":
             env_state = spaces.Box(-np.inf, np.inf, shape=(self.task.env_state_dim,), dtype=np.float64)
-            return spaces.Dict({"agent_pos": vec, "agent_vel": vec, "environment_state": env_state})
+            return spaces.Dict({"agent_pos": vec, "agent_vel": vec, "environment_state": env_state, **effort})
         if self.obs_type == "pixels":
             return pixels
-        return spaces.Dict({"pixels": pixels, "agent_pos": vec})
+        return spaces.Dict({"pixels": pixels, "agent_pos": vec, **effort})
 
     # ------------------------------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -259,12 +265,14 @@ class AlohaEnv(gym.Env):
         return {cam: self._renderer.render(self.data, cam) for cam in self.cameras}
 
     def _observation(self) -> dict:
+        effort = {"agent_effort": agent_vector(self.data.actuator_force, float)} if self.effort else {}
         if self.obs_type == "state":
             return {
                 "agent_pos": self._agent_pos(),
                 "agent_vel": agent_vector(self.data.qvel, normalize_gripper_velocity),
                 "environment_state": self.data.qpos[N_ARM_QPOS:].copy(),
+                **effort,
             }
         if self.obs_type == "pixels":
             return self._pixels()
-        return {"pixels": self._pixels(), "agent_pos": self._agent_pos()}
+        return {"pixels": self._pixels(), "agent_pos": self._agent_pos(), **effort}

@@ -42,6 +42,9 @@ class ResidualConfig(PreTrainedConfig):
     dropout: float = 0.1
     # Feed the base's action chunk (its first `horizon` steps, normalized) to the head, as the reference does.
     use_base_action: bool = True
+    # Feed the actuator forces (`observation.effort`, recorded with `--scene.effort=true`), normalized by the
+    # training data's stats, to the head: CR-DAgger's force input.
+    use_effort: bool = False
     # Targets: label − base action where `intervention` is True and 0 elsewhere (CR-DAgger's zero-residual labels);
     # False: label − base action on every frame (a dataset without an `intervention` column).
     corrections_only: bool = True

@@ -29,7 +29,7 @@ from torch import Tensor, nn
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.policies.residual.base_checkpoint import check_base, load_base
 from lerobot_dagger.policies.residual.configuration_residual import ResidualConfig
-from lerobot_dagger.schema import INTERVENTION
+from lerobot_dagger.schema import INTERVENTION, OBS_EFFORT
 
 
 def residual_mlp(in_dim: int, hidden: list[int], out_dim: int, dropout: float) -> nn.Sequential:
@@ -81,17 +81,34 @@ class ResidualPolicy(PreTrainedPolicy):
         if config.horizon > self.base_chunk_length:
             raise ConfigError(f"{config.type}.horizon={config.horizon} is invalid; the base predicts "
                               f"{self.base_chunk_length} actions per chunk, expected horizon <= that")
-        self.vector_keys = sorted(k for k, f in base_cfg.input_features.items()
-                                  if f.type in (FeatureType.STATE, FeatureType.ENV) and len(f.shape) == 1)
+        # Effort enters only through `use_effort` (with its own stats), even where the base's inputs list it.
+        self.vector_keys = sorted(k for k, f in base_cfg.input_features.items() if k != OBS_EFFORT
+                                  and f.type in (FeatureType.STATE, FeatureType.ENV) and len(f.shape) == 1)
         if not self.vector_keys:
             raise ConfigError(f"the base at {config.base_path} has no state / environment-state input for the head")
         self.action_dim = base_cfg.output_features[ACTION].shape[0]
         self.register_buffer("action_std", _action_std(base.preprocessor), persistent=False)
         in_dim = sum(base_cfg.input_features[k].shape[0] for k in self.vector_keys)
+        if config.use_effort:
+            in_dim += self._effort_normalization(config, dataset_stats)
         if config.use_base_action:
             in_dim += config.horizon * self.action_dim
         self.head = residual_mlp(in_dim, list(config.hidden_dims), config.horizon * self.action_dim, config.dropout)
         self.reset()
+
+    def _effort_normalization(self, config: ResidualConfig, dataset_stats) -> int:
+        """Register the effort input's mean / std (saved with the head: the base never saw effort); its size."""
+        feature = (config.input_features or {}).get(OBS_EFFORT)
+        if feature is None:
+            raise ConfigError(f"{config.type}.use_effort=True needs {OBS_EFFORT!r} among the inputs (a dataset "
+                              f"recorded with --scene.effort=true); inputs: {sorted(config.input_features or {})}")
+        dim = feature.shape[0]
+        stats = (dataset_stats or {}).get(OBS_EFFORT)
+        mean = torch.zeros(dim) if stats is None else torch.as_tensor(stats["mean"], dtype=torch.float32)
+        std = torch.ones(dim) if stats is None else torch.as_tensor(stats["std"], dtype=torch.float32)
+        self.register_buffer("effort_mean", mean.reshape(dim))
+        self.register_buffer("effort_std", std.reshape(dim).clamp_min(1e-3))
+        return dim
 
     # ------------------------------------------------------------------------------------------ torch plumbing
     def _apply(self, fn, *args, **kwargs):
@@ -119,11 +136,17 @@ class ResidualPolicy(PreTrainedPolicy):
         chunk = self.base_postprocessor(self.base.predict_action_chunk(normalized))
         return chunk.to(device), normalized
 
-    def residual(self, normalized: dict[str, Tensor], base_chunk: Tensor) -> Tensor:
-        """(B, horizon, A) residual in raw action units, soft-capped at ±`max_residual`."""
+    def residual(self, normalized: dict[str, Tensor], base_chunk: Tensor, effort: Tensor | None = None) -> Tensor:
+        """(B, horizon, A) residual in raw action units, soft-capped at ±`max_residual`.
+
+        `normalized`: the base preprocessor's output (the base's inputs, normalized by its stats); `base_chunk`:
+        (B, >= horizon, A) raw base actions; `effort`: the raw `observation.effort` (needed with `use_effort`).
+        """
         cfg = self.config
         device = self.action_std.device
         parts = [normalized[k].to(device) for k in self.vector_keys]
+        if cfg.use_effort:
+            parts.append((effort.to(device) - self.effort_mean) / self.effort_std)
         parts = [p[:, -1] if p.ndim == 3 else p for p in parts]  # the current step of an observation window
         if cfg.use_base_action:
             parts.append((base_chunk[:, : cfg.horizon] / self.action_std).flatten(1))
@@ -134,7 +157,7 @@ class ResidualPolicy(PreTrainedPolicy):
         cfg = self.config
         base, normalized = self.base_chunk(batch)
         base = base[:, : cfg.horizon]
-        pred = self.residual(normalized, base)
+        pred = self.residual(normalized, base, batch.get(OBS_EFFORT))
         corrected = None
         if cfg.corrections_only:
             if INTERVENTION not in batch:
@@ -159,7 +182,7 @@ class ResidualPolicy(PreTrainedPolicy):
         """(B, horizon, A) composite actions (raw units): the base's first `horizon` actions plus the residual."""
         base, normalized = self.base_chunk(batch)
         base = base[:, : self.config.horizon]
-        return base + self.residual(normalized, base)
+        return base + self.residual(normalized, base, batch.get(OBS_EFFORT))
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
