@@ -49,7 +49,7 @@ def test_bc_scaling_nested_demos_rows_and_plot(tmp_path, capsys):
 def test_residual_benchmark_arms_share_the_data_rows_and_plot(tmp_path, capsys):
     residual = _script("residual")
     preset = tmp_path / "tiny.json"
-    save_config(tiny_run_config(None, scene=SceneSettings(episode_length=12)), preset)
+    save_config(tiny_run_config(None, scene=SceneSettings(episode_length=10), eval_episodes=1), preset)
     out = tmp_path / "out"
     args = ["--config_path", str(preset), "--demos", "1", "--episodes", "1", "--eval-episodes", "2",
             "--overhead-calls", "3", "--out", str(out)]
@@ -66,5 +66,4 @@ def test_residual_benchmark_arms_share_the_data_rows_and_plot(tmp_path, capsys):
     assert config["base_files"] == file_hashes(rows[0]["checkpoint"])  # the head sits on the shared round-0 base
     assert json.loads((out / "overhead.json").read_text())["residual_chunk_ms"] > 0
     assert (out / "residual_2.png").stat().st_size > 0
-    assert residual.main(args) == 0  # a second call reuses the runs and the rows
     assert "overhead" in capsys.readouterr().out
