@@ -77,6 +77,7 @@ class ResidualPolicy(PreTrainedPolicy):
         object.__setattr__(self, "base_preprocessor", base.preprocessor)
         object.__setattr__(self, "base_postprocessor", base.postprocessor)
         base_cfg = base.policy.config
+        self.base_n_obs_steps = int(getattr(base_cfg, "n_obs_steps", 1))  # read once, not per control step
         self.base_chunk_length = getattr(base_cfg, "chunk_size", None) or base_cfg.n_action_steps
         if config.horizon > self.base_chunk_length:
             raise ConfigError(f"{config.type}.horizon={config.horizon} is invalid; the base predicts "
@@ -120,7 +121,7 @@ class ResidualPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         self._queue: collections.deque = collections.deque()
-        self._history: collections.deque = collections.deque(maxlen=self.config.base_n_obs_steps)
+        self._history: collections.deque = collections.deque(maxlen=self.base_n_obs_steps)
 
     # ------------------------------------------------------------------------------------------------- model
     @torch.no_grad()
@@ -187,7 +188,7 @@ class ResidualPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """(B, A): the next queued composite action; a new chunk every `n_action_steps` steps (as ACT's)."""
-        steps = self.config.base_n_obs_steps
+        steps = self.base_n_obs_steps
         if steps > 1:  # a diffusion base takes a window of observations: keep it here, as its own queues would
             current = {k: v for k, v in batch.items() if k.startswith("observation.")}
             while len(self._history) < steps:
