@@ -49,3 +49,37 @@ def checkpoint_hash(path: str | Path) -> str:
         raise CheckpointNotFoundError(f"no model.safetensors at or under {p}")
     st = weights.stat()
     return _file_hash(str(weights.resolve()), st.st_size, st.st_mtime_ns)
+
+
+def check_policy_features(checkpoint: str | Path, features: dict[str, dict], *, where: str) -> None:
+    """Refuse a checkpoint whose input / output features the scene cannot give or take, naming both sides.
+
+    `features`: the scene's LeRobot features (`SceneSettings.features`); camera shapes there are (H, W, C), a
+    policy's (C, H, W). `where` names the scene in the message (e.g. "task=insertion, obs_type=state").
+    Raises `DatasetMismatchError` before anything runs.
+    """
+    import json
+
+    from lerobot_dagger.errors import DatasetMismatchError
+
+    cfg = json.loads((resolve_checkpoint(checkpoint) / "config.json").read_text())
+    wanted = {**(cfg.get("input_features") or {}), **(cfg.get("output_features") or {})}
+
+    def policy_shape(ft: dict) -> tuple:
+        shape = tuple(ft["shape"])
+        return (shape[1], shape[2], shape[0]) if ft.get("type") == "VISUAL" and len(shape) == 3 else shape
+
+    diffs = [f"{key}: the policy wants {policy_shape(ft)}, the scene gives "
+             f"{tuple(features[key]['shape']) if key in features else 'nothing'}"
+             for key, ft in sorted(wanted.items())
+             if key not in features or policy_shape(ft) != tuple(features[key]["shape"])]
+    if diffs:
+        def fmt(d):
+            return ", ".join(f"{k} {tuple(v)}" for k, v in d.items())
+
+        ours = {k: f["shape"] for k, f in features.items() if k.startswith("observation.") or k == "action"}
+        raise DatasetMismatchError(
+            f"checkpoint {checkpoint} does not fit the scene ({where}): " + "; ".join(diffs)
+            + f". Policy features: {fmt({k: policy_shape(f) for k, f in wanted.items()})}. "
+            f"Scene features: {fmt(ours)}."
+        )

@@ -38,6 +38,14 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "lerobot_dagger.dataset_view:main",
         "Show a dataset episode / round in rerun (interventions, gate, overlays)",
     ),
+    "verify": (
+        "lerobot_dagger.integrity:main",
+        "Check a dataset's files, counts and indices (exit 0 consistent, 3 repairable, 4 corrupt)",
+    ),
+    "repair": (
+        "lerobot_dagger.recovery:main",
+        "Roll a dataset back to its committed episodes, rebuild info.json / stats.json (--drop-corrupt)",
+    ),
     "plot": ("lerobot_dagger.plots:main", "Plot metrics.jsonl of one or more runs to a PNG"),
     "rollout": ("lerobot_dagger.smoke:main", "Smoke test: roll out both scenes for a few steps and save PNG frames"),
 }
@@ -47,7 +55,9 @@ def _usage() -> str:
     width = max(map(len, SUBCOMMANDS))
     lines = ["usage: lerobot-dagger <command> [options]", "", "commands:"]
     lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in SUBCOMMANDS.items()]
-    lines += ["", "Run `lerobot-dagger <command> --help` for the options of a command."]
+    lines += ["", "Run `lerobot-dagger <command> --help` for the options of a command; `--verbose` shows the",
+              "traceback of an error. Exit codes: 0 done, 2 bad input, 130 interrupted (verify: 3 repairable,",
+              "4 corrupt)."]
     return "\n".join(lines)
 
 
@@ -74,10 +84,36 @@ def main(argv: list[str] | None = None) -> int:
 
     register_third_party_plugins()  # LeRobot plugins (policies, envs, ...) installed beside this one
     module, func = SUBCOMMANDS[name][0].split(":")
+    verbose = "--verbose" in rest
     # Subcommands parse sys.argv themselves (draccus' parser.wrap reads it), so present them their own argv.
-    sys.argv = [f"lerobot-dagger {name}", *rest]
-    result = getattr(importlib.import_module(module), func)()
+    sys.argv = [f"lerobot-dagger {name}", *(a for a in rest if a != "--verbose")]
+    from lerobot_dagger.errors import DaggerError, Interrupted
+
+    try:
+        result = getattr(importlib.import_module(module), func)()
+    except (DaggerError, FileExistsError, FileNotFoundError) as e:
+        # A user error (bad value, wrong dataset, a dataset in use): one line, no traceback unless --verbose.
+        if verbose:
+            raise
+        print(f"lerobot-dagger {name}: error: {_one_line(e)}", file=sys.stderr)
+        print("(run again with --verbose for the traceback)", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt as e:
+        saved = f" {e}" if isinstance(e, Interrupted) else ""
+        print(f"\nlerobot-dagger {name}: interrupted.{saved}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     return int(result or 0)
+
+
+#: Exit codes: a user error (bad config, unusable dataset or checkpoint), and Ctrl-C (128 + SIGINT).
+EXIT_USER_ERROR, EXIT_INTERRUPTED = 2, 130
+
+
+def _one_line(e: BaseException) -> str:
+    """The error's message; multi-line messages (verification reports) are kept, indented after the first line."""
+    text = str(e) or type(e).__name__
+    first, *rest = text.splitlines()
+    return "\n".join([first, *(f"  {line}" for line in rest)])
 
 
 if __name__ == "__main__":

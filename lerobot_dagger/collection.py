@@ -8,6 +8,7 @@ an episode with its provenance (`provenance.EpisodeMeta`). Seeds: collection epi
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 from pathlib import Path
@@ -15,12 +16,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_dagger.checkpoints import checkpoint_hash, resolve_checkpoint
+from lerobot_dagger.checkpoints import check_policy_features, checkpoint_hash, resolve_checkpoint
 from lerobot_dagger.config import CollectionSettings, CostSettings, SceneSettings
-from lerobot_dagger.errors import ConfigError
+from lerobot_dagger.errors import ConfigError, Interrupted
 from lerobot_dagger.gating.bundle import GateBundle, bundle_hash
 from lerobot_dagger.gating.frames import read_frames
-from lerobot_dagger.provenance import INFO, EpisodeMeta, read_episode_table
+from lerobot_dagger.provenance import INFO, INFO_BACKUP, EpisodeMeta, read_episode_table
 from lerobot_dagger.recorder import DaggerRecorder
 from lerobot_dagger.rollout import RolloutSpec, iter_episodes, label_from_state
 from lerobot_dagger.schema import EXPERT_LABELED, GATE_SCORE
@@ -57,11 +58,10 @@ def round_counts(table, round_index: int) -> dict:
 def _open_recorder(dataset_root: Path, scene: SceneSettings, collection: CollectionSettings, repo_id: str):
     """(recorder, seeds of each round already recorded) for a new or an existing dataset."""
     features = scene.features(collection.use_videos)
-    if (dataset_root / INFO).exists():
-        table = read_episode_table(dataset_root)
+    if (dataset_root / INFO).exists() or (dataset_root / INFO_BACKUP).exists():
         recorder = DaggerRecorder.open(dataset_root, features=features, fps=FPS, robot_type=ROBOT_TYPE,
-                                       task=scene.instruction)
-        return recorder, table
+                                       task=scene.instruction)  # rolls back an interrupted write first
+        return recorder, read_episode_table(dataset_root)
     recorder = DaggerRecorder.create(dataset_root, repo_id=repo_id, fps=FPS, features=features, robot_type=ROBOT_TYPE,
                                      task=scene.instruction, use_videos=collection.use_videos)
     return recorder, None
@@ -105,6 +105,20 @@ def _label_queries(recorder, root: Path, *, scene, collection, strategy: QueryCo
         ))
 
 
+@contextlib.contextmanager
+def _saving(recorder: DaggerRecorder, round_index: int, root: Path):
+    """The recorder's `with`; Ctrl-C inside becomes `Interrupted` saying how many episodes were saved."""
+    before = recorder.committed_episodes
+    try:
+        with recorder:  # exits by writing every queued episode
+            yield
+    except KeyboardInterrupt:
+        raise Interrupted(
+            f"{recorder.committed_episodes - before} episodes of round {round_index} saved in {root} "
+            f"({recorder.committed_episodes} in all); the episode in progress was discarded"
+        ) from None
+
+
 def collect_round(
     dataset_root: Path,
     *,
@@ -135,6 +149,9 @@ def collect_round(
     strategy.validate()
     cost = cost or CostSettings()
     cost.validate()
+    if checkpoint is not None:
+        check_policy_features(checkpoint, scene.features(collection.use_videos),
+                              where=f"task={scene.task}, obs_type={scene.obs_type}")
     recorder, table = _open_recorder(dataset_root, scene, collection, repo_id)
     done = set() if table is None else set(table.loc[table["dagger_round"] == round_index, "seed"].dropna().astype(int))
     todo = [s for s in seeds if s not in done]
@@ -154,7 +171,7 @@ def collect_round(
         live.log_frame(frame, step)
 
     episodes = iter_episodes(spec, todo, collection.num_envs, on_frame=on_frame if stream else None)
-    with recorder:
+    with _saving(recorder, round_index, dataset_root):
         for result in tqdm(episodes, total=len(todo), desc=f"round {round_index} collect ({strategy.type})", unit="ep"):
             if live is not None and not stream:
                 for step, frame in enumerate(result.frames):

@@ -24,10 +24,12 @@ from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_dagger.collection import collect_round, collection_seed
 from lerobot_dagger.config import CollectionSettings, CostSettings, EvalSettings, SceneSettings, TrainSettings
+from lerobot_dagger.dataset_lock import DatasetLock
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.evaluate import evaluate
 from lerobot_dagger.loop import RunConfig, read_progress, run
-from lerobot_dagger.provenance import INFO, read_episode_table
+from lerobot_dagger.provenance import INFO, INFO_BACKUP, read_episode_table
+from lerobot_dagger.recovery import recover
 from lerobot_dagger.rerun_logging import LiveView
 from lerobot_dagger.strategies import BCConfig, HGDAggerConfig, StrategyConfig
 from lerobot_dagger.training import train_policy
@@ -126,6 +128,12 @@ def _check_collection_args(root, episodes: int, seed: int) -> None:
         raise ConfigError(f"seed={seed!r} is invalid; expected an integer >= 0")
 
 
+def _validate_collection(scene: SceneSettings, collection: CollectionSettings, strategy, cost: CostSettings) -> None:
+    """Every setting of a collecting command checked before the dataset (or its lock file) is touched."""
+    for part in (scene, collection, strategy, cost):
+        part.validate()
+
+
 def _live_view(root: Path, collection: CollectionSettings):
     """A `LiveView` context when `collection.viz` is on (saved to `<root>.live.rrd` without a display)."""
     if not collection.viz:
@@ -136,8 +144,11 @@ def _live_view(root: Path, collection: CollectionSettings):
 def record_demos(cfg: RecordDemosConfig) -> dict:
     """Record `cfg.episodes` expert demonstrations as round `cfg.round`; returns the round's counts."""
     _check_collection_args(cfg.root, cfg.episodes, cfg.seed)
+    if cfg.round < 0:
+        raise ConfigError(f"round={cfg.round!r} is invalid; expected an integer >= 0")
+    _validate_collection(cfg.scene, cfg.collection, cfg.demos, cfg.cost)
     seeds = [collection_seed(cfg.seed, cfg.round, i) for i in range(cfg.episodes)]
-    with _live_view(cfg.root, cfg.collection) as live:
+    with DatasetLock(cfg.root), _live_view(cfg.root, cfg.collection) as live:
         return collect_round(
             Path(cfg.root), scene=cfg.scene, collection=cfg.collection, strategy=cfg.demos, round_index=cfg.round,
             seeds=seeds, checkpoint=None, repo_id=f"local/{Path(cfg.root).name}", live=live, cost=cfg.cost,
@@ -147,17 +158,21 @@ def record_demos(cfg: RecordDemosConfig) -> dict:
 def collect(cfg: CollectConfig) -> dict:
     """Collect one round with `cfg.strategy` and the policy at `cfg.checkpoint`; returns the round's counts."""
     _check_collection_args(cfg.root, cfg.episodes, cfg.seed)
-    if not (Path(cfg.root) / INFO).exists():
-        raise ConfigError(f"--root must be an existing LeRobot dataset (record demos first), got {cfg.root}")
+    root = Path(cfg.root)
+    if not (root / INFO).exists() and not (root / INFO_BACKUP).exists():
+        raise ConfigError(f"--root must be an existing LeRobot dataset (meta/info.json; `lerobot-dagger record-demos` "
+                          f"creates one), got {cfg.root}")
     if cfg.strategy.needs_policy and cfg.checkpoint is None:
         raise ConfigError(f"strategy {cfg.strategy.type!r} needs --checkpoint=<pretrained_model or run folder>")
     if cfg.strategy.needs_signals and cfg.gate is None:
         raise ConfigError(f"strategy {cfg.strategy.type!r} needs --gate=<the gate folder fit for the checkpoint, "
                           f"e.g. RUN/train/round_XX/gate>")
-    table = read_episode_table(cfg.root)
-    round_index = cfg.round if cfg.round is not None else int(table["dagger_round"].max()) + 1 if len(table) else 0
-    seeds = [collection_seed(cfg.seed, round_index, i) for i in range(cfg.episodes)]
-    with _live_view(cfg.root, cfg.collection) as live:
+    _validate_collection(cfg.scene, cfg.collection, cfg.strategy, cfg.cost)
+    with DatasetLock(root), _live_view(cfg.root, cfg.collection) as live:
+        recover(root)  # an interrupted write is rolled back before the table below is read
+        table = read_episode_table(root)
+        round_index = cfg.round if cfg.round is not None else int(table["dagger_round"].max()) + 1 if len(table) else 0
+        seeds = [collection_seed(cfg.seed, round_index, i) for i in range(cfg.episodes)]
         counts = collect_round(
             Path(cfg.root),
             scene=cfg.scene,

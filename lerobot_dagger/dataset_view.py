@@ -29,6 +29,7 @@ from lerobot_dagger.errors import (
     EpisodeNotFoundError,
     MissingFeaturesError,
 )
+from lerobot_dagger.integrity import check_readable
 from lerobot_dagger.provenance import read_episode_table
 from lerobot_dagger.rerun_logging import (
     IMAGES_PREFIX,
@@ -221,6 +222,7 @@ def visualize(
     if episode is not None and round is not None:
         raise ConfigError("pass either episode or round, not both")
     root, repo_id = resolve_dataset(dataset, repo_id)
+    check_readable(root)
     meta = LeRobotDatasetMetadata(repo_id, root=root)
     if not any(k in meta.features for k in DAGGER_KEYS):
         raise MissingFeaturesError(

@@ -39,3 +39,7 @@ class DatasetNotFoundError(DaggerError, FileNotFoundError):
 
 class SimulationUnstableError(DaggerError, RuntimeError):
     """MuJoCo's integration diverged (bad accelerations): the simulation state after this step is meaningless."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C during a writing command; the message says what was saved (every committed episode is kept)."""

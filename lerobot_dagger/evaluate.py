@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 from tqdm import tqdm
 
+from lerobot_dagger.checkpoints import check_policy_features
 from lerobot_dagger.config import EvalSettings, SceneSettings
 from lerobot_dagger.rollout import RolloutSpec, iter_episodes
 
@@ -63,6 +64,8 @@ def evaluate(checkpoint: str, scene: SceneSettings, settings: EvalSettings, *, s
     """Roll out the policy alone (no expert) on `settings.episodes` held-out seeds of `seed` (`eval_seeds`);
     success = the task's final reward stage reached within `scene.episode_length` steps."""
     settings.validate()
+    scene.validate()
+    check_policy_features(checkpoint, scene.features(), where=f"task={scene.task}, obs_type={scene.obs_type}")
     seeds = eval_seeds(seed, settings.episodes)
     spec = RolloutSpec(scene=scene.copy(), strategy=None, checkpoint=str(checkpoint), device=settings.device)
     episodes = iter_episodes(spec, seeds, settings.num_envs)

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from lerobot_dagger.errors import DaggerError
+from lerobot_dagger.integrity import check_readable
 from lerobot_dagger.provenance import read_episode_table, read_info, round_table
 
 
@@ -25,8 +27,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(sys.argv[1:] if argv is None else argv)
     root = Path(args.dataset)
     try:
+        check_readable(root)
         table = read_episode_table(root)
-    except FileNotFoundError as e:
+    except (FileNotFoundError, DaggerError) as e:
         print(f"lerobot-dagger info: {e}", file=sys.stderr)
         return 2
     rounds = round_table(table)

@@ -47,12 +47,14 @@ from lerobot_dagger.config import (
     TrainSettings,
     default_policy,
 )
+from lerobot_dagger.dataset_lock import DatasetLock
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.evaluate import evaluate
 from lerobot_dagger.gate_training import fit_round_gate, gate_metrics
 from lerobot_dagger.gating.bundle import GateBundle
 from lerobot_dagger.plots import plot_runs
 from lerobot_dagger.provenance import atomic_write_bytes
+from lerobot_dagger.recovery import recover
 from lerobot_dagger.rerun_logging import LiveView
 from lerobot_dagger.strategies import BCConfig, DAggerConfig, GatedConfig, StrategyConfig
 from lerobot_dagger.training import train_policy
@@ -84,8 +86,12 @@ class RunConfig:
     eval: EvalSettings = field(default_factory=EvalSettings)
     # Base of every seed: collection episodes, training and held-out evaluation seeds.
     seed: int = 0
-    # Continue a killed run in `output_dir` from its last completed round.
+    # Continue a killed run in `output_dir` from its last completed round (the config must match its config.json
+    # apart from `RESUME_MAY_CHANGE`).
     resume: bool = False
+    # With resume: accept any change of the config against the run's config.json (e.g. another strategy for the
+    # rounds still to come); the differences are logged.
+    resume_force: bool = False
 
     def validate(self) -> None:
         if self.output_dir is None:
@@ -111,6 +117,35 @@ class RunConfig:
                 raise ConfigError(f"strategy.type={self.strategy.type!r} estimates doubt from the policy's dropout or "
                                   f"ensemble, which a residual head on a frozen base does not have; "
                                   f"--train.mode=residual takes strategies without doubt (e.g. hg_dagger)")
+
+
+#: Fields a resumed run may change without `--resume_force=true`: how long it runs, how it is evaluated and how
+#: many processes it uses; nothing that changes what the completed rounds mean.
+RESUME_MAY_CHANGE = ("resume", "resume_force", "rounds", "eval.episodes", "eval.num_envs", "eval.device",
+                     "collection.num_envs", "collection.viz", "train.num_workers", "policy.device")
+
+
+def config_changes(old: dict, new: dict) -> list[str]:
+    """"field: old → new" for each leaf of two encoded configs that differs, outside `RESUME_MAY_CHANGE`."""
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict) and v:
+                out |= flat(v, key + ".")
+            else:
+                out[key] = v
+        return out
+
+    a, b = flat(old), flat(new)
+    return [f"{k}: {a.get(k, '<unset>')!r} → {b.get(k, '<unset>')!r}" for k in sorted(a.keys() | b.keys())
+            if a.get(k) != b.get(k) and not any(k == f or k.startswith(f + ".") for f in RESUME_MAY_CHANGE)]
+
+
+def encode_config(cfg: RunConfig) -> dict:
+    """`cfg` as the JSON document `save_config` writes."""
+    with draccus.config_type("json"):
+        return json.loads(json.dumps(draccus.encode(cfg), default=str))
 
 
 def save_config(cfg: RunConfig, path: Path) -> None:
@@ -225,8 +260,24 @@ def run(cfg: RunConfig) -> Path:
     out = Path(cfg.output_dir)
     if out.exists() and any(out.iterdir()) and not cfg.resume:
         raise FileExistsError(f"{out} exists; pass --resume=true to continue it or choose another --output_dir")
+    if cfg.resume and (out / "config.json").exists():
+        changes = config_changes(json.loads((out / "config.json").read_text()), encode_config(cfg))
+        if changes and not cfg.resume_force:
+            raise ConfigError(f"--resume=true with a config that differs from {out / 'config.json'}: "
+                              + "; ".join(changes) + ". Resume with the run's own config (`--config_path="
+                              f"{out / 'config.json'} --resume=true`), or pass --resume_force=true to continue "
+                              "with these changes")
+        if changes:
+            logger.warning("resuming %s with a changed config (--resume_force): %s", out, "; ".join(changes))
     out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.json")
+    with DatasetLock(out / "dataset", command=f"lerobot-dagger run --output_dir={out}"):
+        if (out / "dataset").exists():
+            recover(out / "dataset")  # a kill inside a round's collection: back to its last committed episode
+        save_config(cfg, out / "config.json")
+        return _run_rounds(cfg, out)
+
+
+def _run_rounds(cfg: RunConfig, out: Path) -> Path:
     progress = read_progress(out)
     metrics_path = out / "metrics.jsonl"
     cumulative_labels, cumulative_cost = _completed_metrics(metrics_path, progress)

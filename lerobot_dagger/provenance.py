@@ -152,12 +152,32 @@ def isna(v) -> bool:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Replace `path` with `data` atomically: readers see the old or the new file, never a torn one."""
+def atomic_write_bytes(path: Path, data: bytes, *, durable: bool = False) -> None:
+    """Replace `path` with `data` atomically: readers see the old or the new file, never a torn one.
+
+    `durable`: fsync the new file before the replace and its folder after, so that the replace survives a power
+    loss (the sidecar's replace is the recorder's commit point).
+    """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data)
+    with open(tmp, "wb") as f:
+        f.write(data)
+        if durable:
+            f.flush()
+            os.fsync(f.fileno())
     os.replace(tmp, path)
+    if durable:
+        fsync_paths([path.parent])
+
+
+def fsync_paths(paths) -> None:
+    """fsync each file or folder of `paths` (folders make the creation / renaming of their entries durable)."""
+    for p in paths:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 def atomic_write_parquet(path: Path, table) -> None:
@@ -230,7 +250,7 @@ def _sidecar_schema():
     return arrow_schema, conv
 
 
-def write_sidecar(root: Path, rows: list[dict]) -> None:
+def write_sidecar(root: Path, rows: list[dict], *, durable: bool = False) -> None:
     """Atomically (re)write `meta/dagger_episodes.parquet` from rows (dicts keyed by `SIDECAR_COLUMNS`).
 
     The file is what `sidecar_frame(rows).to_parquet(index=False)` writes (same arrow schema, pandas metadata and
@@ -245,7 +265,7 @@ def write_sidecar(root: Path, rows: list[dict]) -> None:
     out = pa.BufferOutputStream()
     pq.write_table(pa.Table.from_pydict(cols, schema=arrow_schema), out)
     (Path(root) / "meta").mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(Path(root) / SIDECAR, out.getvalue().to_pybytes())
+    atomic_write_bytes(Path(root) / SIDECAR, out.getvalue().to_pybytes(), durable=durable)
 
 
 def read_sidecar_rows(root: Path) -> list[dict] | None:

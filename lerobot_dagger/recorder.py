@@ -26,7 +26,11 @@ Contracts
   closed (parquet footer written) before it is committed; the commit point is the atomic replace of the sidecar
   table `meta/dagger_episodes.parquet`. `DaggerRecorder.open` (`recovery.recover`) rolls a dataset back to its last
   committed episode: files of an uncommitted episode are deleted, `info.json` / `stats.json` are rebuilt. The
-  partial in-memory episode is simply lost. (Not power-loss safe: nothing is fsync'ed.)
+  partial in-memory episode is simply lost. With ``durable=True`` (the default) an episode's files and folders are
+  fsync'ed before the commit and the sidecar's replace after it, so a committed episode also survives a power loss.
+* One writer at a time: `create` / `open` take the dataset's writer lock (`dataset_lock`), held until `close`; a
+  second writer is refused at once with the holder's PID and command. A dataset with corrupt committed episodes
+  (`integrity.verify`) is refused, pointing to `lerobot-dagger repair`.
 * Every resume in LeRobot 0.6.1 starts new files anyway; writing one file set per episode is the same layout
   that `resume()` after every episode would produce, and LeRobot's readers, `delete_episodes` and
   `split_dataset` work on it (tested).
@@ -39,6 +43,7 @@ Contracts
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -51,14 +56,21 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_dagger import schema
+from lerobot_dagger.dataset_lock import DatasetLock
 from lerobot_dagger.episode_buffer import EpisodeBuffer
 from lerobot_dagger.errors import DaggerError, DatasetMismatchError
-from lerobot_dagger.lerobot_compat.writer import DirectWriter, install_fast_embed_images, rotate_files
+from lerobot_dagger.lerobot_compat.writer import (
+    DirectWriter,
+    install_fast_embed_images,
+    last_episode_files,
+    rotate_files,
+)
 from lerobot_dagger.provenance import (
     SIDECAR,
     EpisodeMeta,
     derive_episode_table,
     episode_counts,
+    fsync_paths,
     read_info,
     read_sidecar_rows,
     repo_id_of,
@@ -87,6 +99,8 @@ class WriterOptions:
         direct_writer: write episodes with `lerobot_compat.writer.DirectWriter` (same files and values as LeRobot's
             `save_episode`, ~20x faster) instead of LeRobot's; None = whenever there are no image / video features
             (the only case it supports).
+        durable: fsync each episode's files before its commit (power-loss safe; its cost is in
+            `benchmarks/recorder.py`). Off, a committed episode survives a killed process but not a power loss.
     """
 
     background: bool = True
@@ -94,6 +108,7 @@ class WriterOptions:
     vcodec: str | None = None
     image_writer_threads: int = 0
     direct_writer: bool | None = None
+    durable: bool = True
 
     def lerobot_kwargs(self) -> dict:
         """Keyword arguments of `LeRobotDataset.create` / `resume` for these options."""
@@ -103,6 +118,17 @@ class WriterOptions:
 
             kwargs["rgb_encoder"] = RGBEncoderConfig(vcodec=self.vcodec)
         return kwargs
+
+
+@contextlib.contextmanager
+def _locked(root: Path):
+    """The writer lock of `root`, released again unless the recorder built under it takes it over (keeps it)."""
+    lock = DatasetLock(root).acquire()
+    try:
+        yield lock
+    except BaseException:
+        lock.release()
+        raise
 
 
 class RecorderStateError(DaggerError, RuntimeError):
@@ -116,8 +142,10 @@ class DaggerRecorder:
     manager or call `close()`.
     """
 
-    def __init__(self, ds, *, task: str, writer: WriterOptions):
+    def __init__(self, ds, *, task: str, writer: WriterOptions, lock: DatasetLock):
         self._ds = ds
+        self._lock = lock
+        self._durable = writer.durable
         self.root = Path(ds.root)
         self.repo_id = ds.repo_id
         self.fps = int(ds.meta.fps)
@@ -169,16 +197,17 @@ class DaggerRecorder:
 
         check_dagger_features(features)
         root = Path(root)
-        if root.exists():
-            raise FileExistsError(f"{root} exists; use DaggerRecorder.open({str(root)!r}) to append to it")
-        install_fast_embed_images()
-        ds = LeRobotDataset.create(
-            repo_id=repo_id, fps=fps, features=features, root=root, robot_type=robot_type, use_videos=use_videos,
-            **writer.lerobot_kwargs(),
-        )
-        write_info_backup(root, repo_id)
-        write_sidecar(root, [])
-        return cls(ds, task=task, writer=writer)
+        with _locked(root) as lock:
+            if root.exists():
+                raise FileExistsError(f"{root} exists; use DaggerRecorder.open({str(root)!r}) to append to it")
+            install_fast_embed_images()
+            ds = LeRobotDataset.create(
+                repo_id=repo_id, fps=fps, features=features, root=root, robot_type=robot_type, use_videos=use_videos,
+                **writer.lerobot_kwargs(),
+            )
+            write_info_backup(root, repo_id)
+            write_sidecar(root, [], durable=writer.durable)
+            return cls(ds, task=task, writer=writer, lock=lock)
 
     @classmethod
     def open(
@@ -196,11 +225,17 @@ class DaggerRecorder:
         `task` defaults to the dataset's most recently added task. The requested `features` / `fps` /
         `robot_type` (when given) are compared with the dataset's first; any
         difference raises `DatasetMismatchError` listing all of them, before anything is written. The dataset is
-        then rolled back to its last committed episode (`recovery.recover`), e.g. after a crash.
+        then rolled back to its last committed episode (`recovery.recover`, which refuses corrupt committed
+        episodes), e.g. after a crash. Raises `DatasetLockedError` while another process writes to it.
         """
+        root = Path(root)
+        with _locked(root) as lock:
+            return cls._open_locked(root, features, fps, robot_type, task, writer, lock)
+
+    @classmethod
+    def _open_locked(cls, root, features, fps, robot_type, task, writer, lock) -> DaggerRecorder:
         from lerobot.datasets import LeRobotDataset
 
-        root = Path(root)
         info = read_info(root)
         diffs = []
         if fps is not None and int(info["fps"]) != int(fps):
@@ -220,7 +255,7 @@ class DaggerRecorder:
         ds = LeRobotDataset.resume(repo_id_of(root), root=root, **writer.lerobot_kwargs())
         if task is None:
             task = str(ds.meta.tasks.index[-1]) if ds.meta.tasks is not None and len(ds.meta.tasks) else ""
-        return cls(ds, task=task, writer=writer)
+        return cls(ds, task=task, writer=writer, lock=lock)
 
     # -- frames ------------------------------------------------------------------------------------------------
 
@@ -231,6 +266,11 @@ class DaggerRecorder:
         """
         self._check_open()
         self._buf.add(frame)
+
+    @property
+    def committed_episodes(self) -> int:
+        """Episodes of the dataset that are committed (durable), this recorder's included."""
+        return len(self._rows)
 
     @property
     def num_buffered_frames(self) -> int:
@@ -320,8 +360,11 @@ class DaggerRecorder:
             write_info_backup(self.root, self.repo_id)  # LeRobot writes info.json in place
         names = {self.task} if tasks is None else set(tasks)
         row = sidecar_row(ep, n, names.pop() if len(names) == 1 else json.dumps(sorted(names)), meta)
+        if self._durable:
+            files = last_episode_files(ds, self._direct)
+            fsync_paths([*files, *{p.parent for p in files}])
         self._rows.append(row)
-        write_sidecar(self.root, self._rows)  # the commit point
+        write_sidecar(self.root, self._rows, durable=self._durable)  # the commit point
 
     def _raise_pending_error(self) -> None:
         if self._error is not None:
@@ -356,8 +399,11 @@ class DaggerRecorder:
                 self._queue.put(None)
                 self._thread.join()
         finally:
-            self._ds.finalize()
-            self._ds.meta.episodes = None  # drop the one-row stand-in (see lerobot_compat.writer.rotate_files)
+            try:
+                self._ds.finalize()
+                self._ds.meta.episodes = None  # drop the one-row stand-in (see lerobot_compat.writer.rotate_files)
+            finally:
+                self._lock.release()
         self._raise_pending_error()
 
     def __enter__(self) -> DaggerRecorder:

@@ -260,8 +260,11 @@ _PROCESS_WORKER: _Worker | None = None
 
 def _init_process(spec: RolloutSpec) -> None:
     global _PROCESS_WORKER  # one worker per process; the pool's initializer is the only writer
+    import signal
+
     import torch
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group; the parent alone handles it
     torch.set_num_threads(1)  # N processes on N cores: no oversubscription
     _PROCESS_WORKER = _Worker(spec)
 

@@ -26,6 +26,7 @@ from lerobot.optim.schedulers import LRSchedulerConfig
 from lerobot_dagger.checkpoints import resolve_checkpoint
 from lerobot_dagger.config import TrainSettings
 from lerobot_dagger.errors import CheckpointNotFoundError, ConfigError, DatasetMismatchError, DatasetNotFoundError
+from lerobot_dagger.integrity import check_readable
 from lerobot_dagger.lerobot_compat.trainer import plain_argv, trainer_hooks, video_backend
 from lerobot_dagger.provenance import episodes_for_rounds as select_rounds
 from lerobot_dagger.provenance import read_episode_table
@@ -68,6 +69,7 @@ def check_dataset_root(root: Path) -> None:
         raise DatasetNotFoundError(f"No LeRobot dataset at {root} (missing {root / 'meta' / 'info.json'})")
     if not any((root / "data").rglob("*.parquet")):
         raise DatasetNotFoundError(f"Dataset at {root} has no data files under {root / 'data'} (not finalized?)")
+    check_readable(root)  # a torn or truncated file: point to `lerobot-dagger repair`, not a raw arrow error
 
 
 

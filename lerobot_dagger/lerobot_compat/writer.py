@@ -171,6 +171,23 @@ def rotate_files(ds) -> None:
 
 
 
+def last_episode_files(ds, direct: DirectWriter | None) -> list[Path]:
+    """The files the last saved episode wrote or changed (data, meta-episodes, videos, info / stats / tasks), for
+    fsync before its commit. `direct`: the `DirectWriter` that wrote it, else LeRobot's writer did (`rotate_files`
+    left its meta row in `ds.meta.episodes[-1]`)."""
+    from lerobot.datasets.utils import DEFAULT_EPISODES_PATH
+
+    m, root = ds.meta, Path(ds.meta.root)
+    last = direct.last if direct is not None else m.episodes[-1]
+    files = [root / m.data_path.format(chunk_index=last["data/chunk_index"], file_index=last["data/file_index"]),
+             root / DEFAULT_EPISODES_PATH.format(chunk_index=last["meta/episodes/chunk_index"],
+                                                 file_index=last["meta/episodes/file_index"])]
+    files += [root / m.video_path.format(video_key=k, chunk_index=last[f"videos/{k}/chunk_index"],
+                                         file_index=last[f"videos/{k}/file_index"]) for k in m.video_keys]
+    files += [p for p in (root / "meta/info.json", root / "meta/stats.json", root / "meta/tasks.parquet") if p.exists()]
+    return files
+
+
 def json_indent4(obj) -> str:
     """`json.dumps(obj, indent=4, ensure_ascii=False)`, byte for byte, for dicts (str keys) / lists / str / int /
     float / bool / None: what LeRobot's `write_json` writes, without the pure-Python indenting encoder (~10x faster
