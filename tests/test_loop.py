@@ -16,9 +16,10 @@ from fixtures import data_frames, read_entities, tiny_run_config
 
 from lerobot_dagger import schema
 from lerobot_dagger.collection import collect_round, collection_seed
-from lerobot_dagger.config import CollectionSettings, SceneSettings, TrainSettings
-from lerobot_dagger.evaluate import eval_seeds
-from lerobot_dagger.loop import load_config, read_progress, run, save_config
+from lerobot_dagger.config import CollectionSettings, EvalSettings, SceneSettings, TrainSettings
+from lerobot_dagger.errors import ConfigError, DatasetMismatchError
+from lerobot_dagger.evaluate import eval_seeds, evaluate
+from lerobot_dagger.loop import config_changes, encode_config, load_config, read_progress, run, save_config
 from lerobot_dagger.provenance import read_episode_table, round_table
 from lerobot_dagger.rerun_logging import LiveView
 from lerobot_dagger.strategies import HGDAggerConfig
@@ -86,6 +87,26 @@ def test_tiny_run_layout_counts_and_labels(tiny_run):
 def test_run_refuses_existing_output_without_resume(tiny_run):
     with pytest.raises(FileExistsError, match="--resume=true"):
         run(tiny_run_config(tiny_run))
+
+
+def test_resume_with_a_changed_config_is_refused_before_anything_is_written(tiny_run):
+    config = (tiny_run / "config.json").read_bytes()
+    changed = tiny_run_config(tiny_run, scene=SceneSettings(episode_length=30), seed=1, resume=True)
+    with pytest.raises(ConfigError, match=r"scene\.episode_length: 20 → 30; seed: 0 → 1.*--resume_force=true"):
+        run(changed)
+    assert (tiny_run / "config.json").read_bytes() == config
+    old = json.loads(config)
+    allowed = encode_config(tiny_run_config(tiny_run, rounds=5, eval_episodes=50, resume=True))
+    assert config_changes(old, allowed) == []
+    assert "strategy.type: 'dagger' → 'hg_dagger'" in config_changes(
+        old, encode_config(tiny_run_config(tiny_run, strategy=HGDAggerConfig())))
+
+
+def test_a_checkpoint_of_another_task_is_refused_naming_both_feature_sets(tiny_run):
+    ckpt = read_progress(tiny_run)["checkpoints"]["1"]
+    with pytest.raises(DatasetMismatchError, match=r"observation\.environment_state: the policy wants \(7,\), the "
+                       r"scene gives \(14,\).*Policy features: .*Scene features: "):
+        evaluate(ckpt, SceneSettings(task="insertion", episode_length=5), EvalSettings(episodes=1), seed=0)
 
 
 def test_resume_after_kill(tmp_path):
@@ -283,7 +304,8 @@ def test_a_run_resumed_under_a_gated_strategy_fits_the_missing_gate(tiny_run, tm
 
     out = tmp_path / "continued"
     shutil.copytree(tiny_run, out)
-    run(tiny_run_config(out, strategy=_gated("safe_dagger"), rounds=2, eval_episodes=1, resume=True))
+    run(tiny_run_config(out, strategy=_gated("safe_dagger"), rounds=2, eval_episodes=1, resume=True,
+                        resume_force=True))  # another strategy: a deliberate change of the run's config
     progress = read_progress(out)
     assert progress["completed_rounds"] == [0, 1, 2] and set(progress["gates"]) == {"1", "2"}
     table = read_episode_table(out / "dataset")
