@@ -4,7 +4,8 @@
         [--episodes 6] [--steps 400] [--rounds 3] [--video-frames 100] [--codecs libsvtav1,h264]
 
 Part 1 runs the same loop (reset, `steps` env steps with a smooth action) without recording ("baseline") and with
-`DaggerRecorder` (background and synchronous saving), side by side: `rounds` rounds, each running every variant
+`DaggerRecorder` (background and synchronous saving, both fsync'ing each episode before its commit, and background
+saving without fsync: the cost of durable commits), side by side: `rounds` rounds, each running every variant
 once in a rotating order (so load drifts of a shared machine hit all variants alike), after a warm-up of every
 variant. The recorded variants build the frame dicts (`observation_to_frame` + the DAgger columns), call
 `add_frame` per step and `save_episode` per episode, and include `close()`, i.e. until every episode is durable.
@@ -90,21 +91,24 @@ def main() -> None:
     try:
         env = make_env("transfer_cube", obs_type="state")
         feats = {**schema.observation_features(7), **schema.dagger_features()}
-        variants = ("baseline", "background", "sync")
+        # "background" and "sync" fsync each episode before its commit (the default, `WriterOptions.durable`);
+        # "no_fsync" is "background" without it.
+        variants = ("baseline", "background", "no_fsync", "sync")
 
         def run(name: str, episodes: int, steps: int) -> dict:
             rec = None
             if name != "baseline":
                 rec = DaggerRecorder.create(tmp / f"{name}_{time.time_ns()}", repo_id="local/bench", fps=50,
                                             features=feats, task="cube",
-                                            writer=WriterOptions(background=(name == "background")))
+                                            writer=WriterOptions(background=(name != "sync"),
+                                                                 durable=(name != "no_fsync")))
             return run_loop(env, episodes, steps, rec, feats)
 
         for name in variants:  # warm-up: imports, caches, first-file costs
             run(name, 2, 50)
         res: dict[str, list[dict]] = {v: [] for v in variants}
         for r in range(args.rounds):
-            for name in variants[r % 3:] + variants[:r % 3]:
+            for name in variants[r % len(variants):] + variants[:r % len(variants)]:
                 res[name].append(run(name, args.episodes, args.steps))
         med = {v: float(np.median([x["wall"] for x in res[v]])) for v in variants}
         n_frames = args.episodes * args.steps
@@ -148,7 +152,8 @@ def main() -> None:
             if name != "baseline":
                 rec = DaggerRecorder.create(tmp / f"c{name}_{time.time_ns()}", repo_id="local/bench", fps=50,
                                             features=feats, task="cube",
-                                            writer=WriterOptions(background=(name == "background")))
+                                            writer=WriterOptions(background=(name != "sync"),
+                                                                 durable=(name != "no_fsync")))
             t0 = time.perf_counter()
             for ep in range(episodes):
                 result = run_episode(
@@ -166,7 +171,7 @@ def main() -> None:
             run_collect(name, 1)
         cres: dict[str, list[float]] = {v: [] for v in variants}
         for r in range(args.rounds):
-            for name in variants[r % 3 :] + variants[: r % 3]:
+            for name in variants[r % len(variants):] + variants[:r % len(variants)]:
                 cres[name].append(run_collect(name, args.episodes))
         cmed = {v: float(np.median(cres[v])) for v in variants}
         print(

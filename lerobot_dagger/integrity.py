@@ -40,7 +40,9 @@ class IntegrityReport:
     """What `verify` found. Paths are relative to `root`; `rows` are the committed episodes' meta rows.
 
     Attributes:
-        uncommitted: files a rollback deletes (uncommitted episodes, staging leftovers).
+        uncommitted: files of uncommitted episodes (a rollback deletes them).
+        leftovers: staging folders / temp files (LeRobot's `images/`, `tmp*`); harmless to readers, not counted in
+            `exit_code`, deleted by a rollback.
         inconsistent: descriptions of `info.json` / `stats.json` problems a rebuild fixes.
         corrupt: descriptions of committed files that are unreadable or wrong.
         corrupt_episodes: committed episode indices affected by `corrupt`.
@@ -51,6 +53,7 @@ class IntegrityReport:
 
     root: Path
     uncommitted: list[str] = field(default_factory=list)
+    leftovers: list[str] = field(default_factory=list)
     inconsistent: list[str] = field(default_factory=list)
     corrupt: list[str] = field(default_factory=list)
     corrupt_episodes: list[int] = field(default_factory=list)
@@ -73,6 +76,7 @@ class IntegrityReport:
         n_frames = sum(int(r["length"]) for r in self.rows)
         lines = [f"{self.root}: {len(self.rows)} committed episodes, {n_frames} frames"]
         lines += [f"  uncommitted (rollback deletes it): {p}" for p in self.uncommitted]
+        lines += [f"  staging leftover (harmless; rollback deletes it): {p}" for p in self.leftovers]
         lines += [f"  inconsistent (rebuilt from the committed episodes): {p}" for p in self.inconsistent]
         lines += [f"  CORRUPT: {p}" for p in self.corrupt]
         if self.ok:
@@ -102,7 +106,7 @@ def verify(root: str | Path) -> IntegrityReport:
     root = Path(root)
     rep = IntegrityReport(root)
     rep.info = _read_info(root, rep)
-    rep.uncommitted += _staging_leftovers(root)
+    rep.leftovers = _staging_leftovers(root)
     committed = _committed_indices(root, rep)
 
     # meta/episodes: each file's rows are committed, uncommitted, or (never written so) mixed.

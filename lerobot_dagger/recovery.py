@@ -71,7 +71,7 @@ def _apply_lossless(root: Path, rep: IntegrityReport) -> dict:
     import pyarrow.parquet as pq
 
     report = {"removed": [], "rolled_back_episodes": [], "rebuilt_info": False}
-    for rel in rep.uncommitted:
+    for rel in rep.uncommitted + rep.leftovers:
         p = root / rel
         if rel.startswith("meta/episodes/"):
             with contextlib.suppress(Exception):  # a torn file: its episode index is unknown
@@ -81,7 +81,7 @@ def _apply_lossless(root: Path, rep: IntegrityReport) -> dict:
         else:
             p.unlink(missing_ok=True)
         report["removed"].append(rel)
-    if rep.inconsistent or report["removed"]:
+    if rep.inconsistent or rep.uncommitted:
         _rebuild_info(root, rep.info, rep.rows)
         report["rebuilt_info"] = True
         logger.warning("Recovered %s to %d committed episodes: %s", root, len(rep.rows), report)

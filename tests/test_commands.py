@@ -12,6 +12,7 @@ import pytest
 from fixtures import PLAIN_FEATURES, env_episodes, plain_dataset, resumed_dataset
 
 from lerobot_dagger import cli
+from lerobot_dagger.dataset_lock import lock_path
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.provenance import read_episode_table, round_table
 
@@ -58,23 +59,31 @@ def test_record_train_collect_eval(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv, match", [
     (["record-demos", "--episodes=0"], "episodes=0 is invalid"),
+    (["record-demos", "--episodes=-3"], "episodes=-3 is invalid"),
     (["record-demos", "--seed=-1"], "seed=-1 is invalid"),
+    (["record-demos", "--round=-1"], "round=-1 is invalid"),
     (["record-demos", "--collection.num_envs=0"], "collection.num_envs=0 is invalid"),
+    (["record-demos", "--collection.expert.noise_std=-0.1"], "expert.noise_std=-0.1 is invalid"),
     (["record-demos", "--demos.execution_noise_std=-1"], "execution_noise_std"),
     (["record-demos", "--scene.task=cube"], "Unknown task 'cube'"),
     (["record-demos", "--cost.trajectory_factor=0"], "cost.trajectory_factor=0"),
+    (["collect", "--strategy.type=bc", "--episodes=0"], "episodes=0 is invalid"),
 ])
-def test_bad_parameters_are_refused_before_anything_is_written(tmp_path, argv, match):
+def test_bad_parameters_are_refused_before_anything_is_written(tmp_path, capsys, argv, match):
+    """A user error: exit 2, one line naming the value (no traceback), and nothing created, not even a lock file."""
     root = tmp_path / "never"
-    with pytest.raises(ConfigError, match=match):
-        cli.main([*argv, f"--root={root}"])
-    assert not root.exists()
+    assert cli.main([*argv, f"--root={root}", "--scene.episode_length=12"]) == 2
+    err = capsys.readouterr().err
+    assert match in err and "Traceback" not in err
+    assert not root.exists() and not lock_path(root).exists()
+    with pytest.raises(ConfigError, match=match):  # --verbose: the exception itself, for the traceback
+        cli.main([*argv, f"--root={root}", "--verbose"])
 
 
-def test_collect_with_a_gated_strategy_needs_its_gate(tmp_path):
+def test_collect_with_a_gated_strategy_needs_its_gate(tmp_path, capsys):
     root = plain_dataset(tmp_path / "ds", PLAIN_FEATURES, 1, np.random.default_rng(0), length=3)
-    with pytest.raises(ConfigError, match="needs --gate"):
-        cli.main(["collect", f"--root={root}", "--checkpoint=ckpt", "--strategy.type=safe_dagger"])
+    assert cli.main(["collect", f"--root={root}", "--checkpoint=ckpt", "--strategy.type=safe_dagger"]) == 2
+    assert "needs --gate" in capsys.readouterr().err
 
 
 def test_info_cli(tmp_path):

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 from fixtures import tiny_run_config
 
+from lerobot_dagger import cli
 from lerobot_dagger.config import (
     CollectionSettings,
     CostSettings,
@@ -31,7 +30,7 @@ def test_every_preset_parses(path):
     assert cfg.policy.type in ("act", "diffusion") and cfg.policy.push_to_hub is False
 
 
-def test_bad_config_values():
+def test_bad_config_values(capsys):
     with pytest.raises(ConfigError, match=r"beta must be in \[0, 1\], got 1.5"):
         tiny_run_config(Path("/tmp/never"), strategy=DAggerConfig(beta=1.5)).validate()
     with pytest.raises(ConfigError, match="Unknown task 'cube'"):
@@ -42,20 +41,12 @@ def test_bad_config_values():
         tiny_run_config(Path("/tmp/never"), initial_demos=0).validate()
     with pytest.raises(ConfigError, match="train.round_steps=0 is invalid"):
         tiny_run_config(Path("/tmp/never"), train=TrainSettings(round_steps=0)).validate()
-    bad = subprocess.run(
-        [sys.executable, "-m", "lerobot_dagger.cli", "run", "--output_dir=/tmp/x", "--strategy.type=dagr"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert bad.returncode != 0 and "dagr" in bad.stderr
-    missing = subprocess.run(
-        [sys.executable, "-m", "lerobot_dagger.cli", "collect", "--root=/tmp/does-not-exist"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert missing.returncode != 0 and "must be an existing LeRobot dataset" in missing.stderr
+
+    with pytest.raises(SystemExit) as bad:  # draccus / argparse: exit 2 with the choices listed
+        cli.main(["run", "--output_dir=/tmp/x", "--strategy.type=dagr"])
+    assert bad.value.code == 2 and "invalid choice: 'dagr'" in capsys.readouterr().err
+    assert cli.main(["collect", "--root=/tmp/does-not-exist"]) == 2
+    assert "must be an existing LeRobot dataset" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

@@ -195,26 +195,10 @@ def test_every_committed_episode_is_durable_before_its_commit(tmp_path, frames, 
                 "meta/info.json", "meta/stats.json", "data/chunk-000", "meta"} <= names
 
 
-# ------------------------------------------------------------------------------------ validation before writing
-@pytest.mark.parametrize("bad, match", [
-    ("--episodes=0", "episodes=0"), ("--episodes=-3", "episodes=-3"), ("--seed=-1", "seed=-1"),
-    ("--collection.num_envs=0", "collection.num_envs=0"), ("--collection.expert.noise_std=-0.1", "noise_std=-0.1"),
-    ("--round=-1", "round=-1"),
-])
-def test_bad_record_demos_values_are_refused_before_anything_is_written(tmp_path, capsys, bad, match):
-    root = tmp_path / "never"
-    assert cli.main(["record-demos", f"--root={root}", bad, *SCENE]) == 2
-    err = capsys.readouterr().err
-    assert match in err and "Traceback" not in err
-    assert not root.exists() and not lock_path(root).exists()
-
-
-def test_user_errors_exit_2_with_one_line_and_ctrl_c_exits_130_with_the_count(tmp_path):
-    """Real processes: a user error prints no traceback (it does with --verbose); SIGINT during record-demos stops
-    cleanly with exit 130, says how many episodes were saved, and leaves a consistent dataset."""
-    bad = subprocess.run([sys.executable, "-m", "lerobot_dagger.cli", "eval", "--checkpoint=/nowhere",
-                          "--eval.episodes=0"], capture_output=True, text=True, timeout=120)
-    assert bad.returncode == 2 and "eval.episodes=0" in bad.stderr and "Traceback" not in bad.stderr
+# ------------------------------------------------------------------------------------------ exit codes, Ctrl-C
+def test_ctrl_c_exits_130_saying_how_many_episodes_were_saved(tmp_path):
+    """A real process: SIGINT during record-demos stops cleanly (no traceback), exit 130, says how many episodes
+    were saved, and leaves a consistent dataset. (User errors: exit 2, one line, `test_commands`.)"""
     root = tmp_path / "ds"
     proc = subprocess.Popen([sys.executable, "-m", "lerobot_dagger.cli", "record-demos", f"--root={root}",
                              "--episodes=200", "--scene.episode_length=40"], stderr=subprocess.PIPE, text=True)
