@@ -86,17 +86,16 @@ def test_collect_with_a_gated_strategy_needs_its_gate(tmp_path, capsys):
     assert "needs --gate" in capsys.readouterr().err
 
 
-def test_info_cli(tmp_path):
+def test_info_cli(tmp_path, capsys):
     root = resumed_dataset(tmp_path / "dagger", env_episodes(2))
-    out = subprocess.run([str(BIN / "lerobot-dagger"), "info", str(root)],
+    out = subprocess.run([str(BIN / "lerobot-dagger"), "info", str(root)],  # the console script, once
                          capture_output=True, text=True, check=True).stdout
     assert "3 episodes, 90 frames @ 50 fps" in out and "hg_dagger" in out
-    doc = json.loads(subprocess.run([str(BIN / "lerobot-dagger"), "info", str(root), "--json"],
-                                    capture_output=True, text=True, check=True).stdout)
+    assert cli.main(["info", str(root), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
     assert [(r["dagger_round"], r["episodes"], r["interventions"]) for r in doc["rounds"]] == [(1, 2, 2), (2, 1, 1)]
-    missing = subprocess.run([str(BIN / "lerobot-dagger"), "info", str(tmp_path / "nothing")],
-                             capture_output=True, text=True)
-    assert missing.returncode == 2 and "not a LeRobot dataset" in missing.stderr
+    assert cli.main(["info", str(tmp_path / "nothing")]) == 2
+    assert "not a LeRobot dataset" in capsys.readouterr().err
 
 
 def test_unknown_command_suggests_one(capsys):

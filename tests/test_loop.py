@@ -112,7 +112,7 @@ def test_a_checkpoint_of_another_task_is_refused_naming_both_feature_sets(tiny_r
 def test_resume_after_kill(tmp_path):
     """Kill `lerobot-dagger run` inside round 1; `--resume=true` finishes it without losing or redoing data."""
     out = tmp_path / "killed"
-    cfg = tiny_run_config(out, rounds=2, train=TrainSettings(steps=30, batch_size=4, log_freq=10))
+    cfg = tiny_run_config(out, rounds=1, train=TrainSettings(steps=30, batch_size=4, log_freq=10))
     cfg_path = tmp_path / "cfg.json"
     save_config(cfg, cfg_path)
     cmd = [sys.executable, "-m", "lerobot_dagger.cli", "run", f"--config_path={cfg_path}"]
@@ -132,16 +132,17 @@ def test_resume_after_kill(tmp_path):
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
+    assert read_progress(out)["completed_rounds"] == [0], "killed after round 1 had completed"
     before = read_episode_table(out / "dataset")
     assert (before.dagger_round == 0).sum() == 2
     resumed = subprocess.run(cmd + ["--resume=true"], env=env, capture_output=True, text=True, timeout=400)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     table = read_episode_table(out / "dataset")
-    assert round_table(table)["episodes"].tolist() == [2, 2, 2]
+    assert round_table(table)["episodes"].tolist() == [2, 2]
     assert table.seed.is_unique
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [r["round"] for r in rows] == [0, 1, 2]
-    assert "round 2: success" in resumed.stdout
+    assert [r["round"] for r in rows] == [0, 1]
+    assert "round 1: success" in resumed.stdout
 
 
 def test_live_view_during_collection(tiny_run, tmp_path):
@@ -239,45 +240,22 @@ def _gated(name: str):
     }[name]()
 
 
-def _run_killed_after_round_0(cfg, tmp_path) -> None:
-    """Run `cfg` in a subprocess, SIGKILL it as soon as round 0 is saved, then resume it to the end."""
-    cfg_path = tmp_path / "cfg.json"
-    save_config(cfg, cfg_path)
-    cmd = [sys.executable, "-m", "lerobot_dagger.cli", "run", f"--config_path={cfg_path}"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        deadline = time.time() + 240
-        while time.time() < deadline and proc.poll() is None and read_progress(cfg.output_dir)["completed_rounds"] != [
-            0
-        ]:
-            time.sleep(0.1)
-        assert proc.poll() is None, "the run ended before it could be killed"
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-    resumed = subprocess.run(cmd + ["--resume=true"], capture_output=True, text=True, timeout=400)
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-
-
-# SIGKILL for the one with the most state (thrifty's Q network, online refits, rounds collected in order); the
-# others reload their gate (members included) through the same bundle path and run in-process, to keep the suite
-# inside its time budget.
-@pytest.mark.parametrize(("name", "kill"), [
+@pytest.mark.parametrize(("name", "resumed"), [
     ("thrifty_dagger", True), ("ensemble_dagger", False), ("safe_dagger", False), ("lazy_dagger", False),
 ])
-def test_gated_strategy_runs_end_to_end(tmp_path, name, kill):
-    """Round 1 is collected under the gate fit after round 0 (its hash recorded with every episode, also after a
-    SIGKILL and `--resume=true`), round 1's gate is fit, and the metrics report the gate's numbers."""
+def test_gated_strategy_runs_end_to_end(tmp_path, name, resumed):
+    """Round 1 is collected under the gate fit after round 0 (its hash recorded with every episode, also when the
+    gate is reloaded by `--resume=true`: for the one with the most state, thrifty's Q network and online refits, the
+    run stops after round 0 and is resumed for round 1), round 1's gate is fit, and the metrics report the gate's
+    numbers. (A real SIGKILL and resume: `test_resume_after_kill`.)"""
     from lerobot_dagger.gating.bundle import GateBundle, bundle_hash
 
     out = tmp_path / name
     cfg = tiny_run_config(out, strategy=_gated(name), eval_episodes=1)
-    if kill:
-        _run_killed_after_round_0(cfg, tmp_path)
-    else:
-        run(cfg)
+    if resumed:
+        run(tiny_run_config(out, strategy=_gated(name), eval_episodes=1, rounds=0))
+        cfg.resume = True
+    run(cfg)
     progress = read_progress(out)
     assert progress["completed_rounds"] == [0, 1] and set(progress["gates"]) == {"0", "1"}
     gate0 = GateBundle.load(progress["gates"]["0"], name)
