@@ -25,6 +25,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "lerobot_dagger.commands:collect_main",
         "Collect one round of corrections with a policy and a strategy",
     ),
+    "teleop": (
+        "lerobot_dagger.commands:teleop_main",
+        "Correct a policy yourself: watch it act, take over (keyboard / gamepad / SpaceMouse), hand back",
+    ),
     "train": (
         "lerobot_dagger.commands:train_main",
         "Retrain ACT / diffusion on chosen rounds of a DAgger dataset (LeRobot trainer)",

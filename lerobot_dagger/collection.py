@@ -55,7 +55,7 @@ def round_counts(table, round_index: int) -> dict:
     }
 
 
-def _open_recorder(dataset_root: Path, scene: SceneSettings, collection: CollectionSettings, repo_id: str):
+def open_recorder(dataset_root: Path, scene: SceneSettings, collection: CollectionSettings, repo_id: str):
     """(recorder, seeds of each round already recorded) for a new or an existing dataset."""
     features = scene.features(collection.use_videos)
     if (dataset_root / INFO).exists() or (dataset_root / INFO_BACKUP).exists():
@@ -152,7 +152,7 @@ def collect_round(
     if checkpoint is not None:
         check_policy_features(checkpoint, scene.features(collection.use_videos),
                               where=f"task={scene.task}, obs_type={scene.obs_type}")
-    recorder, table = _open_recorder(dataset_root, scene, collection, repo_id)
+    recorder, table = open_recorder(dataset_root, scene, collection, repo_id)
     done = set() if table is None else set(table.loc[table["dagger_round"] == round_index, "seed"].dropna().astype(int))
     todo = [s for s in seeds if s not in done]
     spec = RolloutSpec(scene=scene.copy(), strategy=strategy, round_index=round_index, expert=collection.expert,

@@ -23,7 +23,14 @@ from pathlib import Path
 from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_dagger.collection import collect_round, collection_seed
-from lerobot_dagger.config import CollectionSettings, CostSettings, EvalSettings, SceneSettings, TrainSettings
+from lerobot_dagger.config import (
+    CollectionSettings,
+    CostSettings,
+    EvalSettings,
+    SceneSettings,
+    TeleopSettings,
+    TrainSettings,
+)
 from lerobot_dagger.dataset_lock import DatasetLock
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.evaluate import evaluate
@@ -196,6 +203,67 @@ def record_demos_main() -> int:
 def collect_main() -> int:
     """`lerobot-dagger collect`."""
     return _draccus_command(lambda cfg: _print_json(collect(cfg)), CollectConfig)
+
+
+# ------------------------------------------------------------------------------------------------------ teleop
+@dataclass
+class TeleopConfig:
+    """`lerobot-dagger teleop`: a person corrects the policy at `checkpoint`; episodes appended as a new round."""
+
+    # The dataset folder to create or append to.
+    root: Path | None = None
+    # The policy the person watches: a pretrained_model, checkpoint step or training run folder.
+    checkpoint: str | None = None
+    scene: SceneSettings = field(default_factory=SceneSettings)
+    collection: CollectionSettings = field(default_factory=CollectionSettings)
+    teleop: TeleopSettings = field(default_factory=TeleopSettings)
+    # Episodes to record (a re-recorded one repeats its seed and counts once).
+    episodes: int = 5
+    # Base seed of the episodes (`collection.collection_seed`).
+    seed: int = 0
+    # Round index of the new episodes; None = one more than the dataset's highest round.
+    round: int | None = None
+    # The expert-cost model (`expert_cost` per episode: the person's labelled frames).
+    cost: CostSettings = field(default_factory=CostSettings)
+
+
+def teleop(cfg: TeleopConfig) -> dict:
+    """Run a teleop session as `cfg` says; returns what it saved. Everything is checked before the dataset is
+    touched: the settings, the checkpoint against the scene, and the device (its package and the hardware)."""
+    from lerobot_dagger.checkpoints import check_policy_features
+    from lerobot_dagger.collection import open_recorder
+    from lerobot_dagger.teleop.devices import make_device
+    from lerobot_dagger.teleop.session import run_teleop
+
+    _check_collection_args(cfg.root, cfg.episodes, cfg.seed)
+    if cfg.checkpoint is None:
+        raise ConfigError("--checkpoint=<pretrained_model or run folder> is required: the policy to correct")
+    _validate_collection(cfg.scene, cfg.collection, cfg.teleop, cfg.cost)
+    check_policy_features(cfg.checkpoint, cfg.scene.features(cfg.collection.use_videos),
+                          where=f"task={cfg.scene.task}, obs_type={cfg.scene.obs_type}")
+    device = make_device(cfg.teleop)
+    root = Path(cfg.root)
+    try:
+        with DatasetLock(root), _live_view(cfg.root, cfg.collection) as live:
+            recorder, table = open_recorder(root, cfg.scene, cfg.collection, f"local/{root.name}")
+            if cfg.round is not None:
+                round_index = cfg.round
+            else:
+                round_index = int(table["dagger_round"].max()) + 1 if table is not None and len(table) else 1
+            seeds = [collection_seed(cfg.seed, round_index, i) for i in range(cfg.episodes)]
+            with recorder:
+                report = run_teleop(recorder, checkpoint=cfg.checkpoint, scene=cfg.scene, collection=cfg.collection,
+                                    teleop=cfg.teleop, seeds=seeds, round_index=round_index, device=device,
+                                    cost=cfg.cost, live=live)
+    finally:
+        device.close()
+    return {"round": round_index, "saved_episodes": report.saved, "marks": report.marks,
+            "discarded": report.discarded, "rerecorded": report.rerecorded, "stopped": report.stopped}
+
+
+def teleop_main() -> int:
+    """`lerobot-dagger teleop`."""
+    return _draccus_command(lambda cfg: _print_json(teleop(cfg)), TeleopConfig)
 
 
 # -------------------------------------------------------------------------------------------------------- eval

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.optim.schedulers import LRSchedulerConfig
@@ -139,6 +140,49 @@ class CollectionSettings:
                  self.post_success_steps, "an integer >= 0")
         _require(_is_int(self.num_envs) and self.num_envs >= 1, "collection.num_envs", self.num_envs,
                  "an integer >= 1")
+
+
+#: Teleop input devices (`teleop.devices`).
+TELEOP_DEVICES = ("keyboard", "gamepad", "spacemouse", "scripted")
+VIEWER_MODES = ("auto", "on", "off")
+
+
+@dataclass
+class TeleopSettings:
+    """A person at the controls (`lerobot-dagger teleop`, `teleop.session`)."""
+
+    # keyboard | gamepad | spacemouse (extra: pip install "lerobot-dagger[teleop]") | scripted (--teleop.events).
+    device: str = "keyboard"
+    # The scripted device's events: a JSON list of {"step", "event"} / {"step", "move", "gripper", "steps"}.
+    events: Path | None = None
+    # Metres per control step at full deflection (0.004 m at 50 Hz = 0.2 m/s).
+    step_size: float = 0.004
+    # Radians per control step at full deflection (SpaceMouse twists).
+    rotation_step: float = 0.02
+    # Normalized gripper opening per control step of a gripper command.
+    gripper_step: float = 0.05
+    # Steps over which the executed action moves from the last human action to the policy's at hand-back.
+    handover_steps: int = 10
+    # Pace the scene at its 50 Hz in wall time (off: as fast as it computes; scripted sessions, tests).
+    realtime: bool = True
+    # > 1 slows the scene down (2.0: half speed) for people who need it.
+    slow_motion: float = 1.0
+    # MuJoCo's passive viewer window: auto (when a display exists), on, off.
+    viewer: str = "auto"
+
+    def validate(self) -> None:
+        _require(self.device in TELEOP_DEVICES, "teleop.device", self.device, f"one of {list(TELEOP_DEVICES)}")
+        _require(self.viewer in VIEWER_MODES, "teleop.viewer", self.viewer, f"one of {list(VIEWER_MODES)}")
+        for name in ("step_size", "rotation_step", "gripper_step"):
+            value = getattr(self, name)
+            _require(isinstance(value, (int, float)) and math.isfinite(value) and value > 0, f"teleop.{name}",
+                     value, "a finite number > 0")
+        _require(_is_int(self.handover_steps) and self.handover_steps >= 0, "teleop.handover_steps",
+                 self.handover_steps, "an integer >= 0")
+        _require(isinstance(self.slow_motion, (int, float)) and 1 <= self.slow_motion <= 100, "teleop.slow_motion",
+                 self.slow_motion, "a number in [1, 100]")
+        _require(self.device != "scripted" or self.events is None or Path(self.events).is_file(), "teleop.events",
+                 self.events, "an existing JSON file")
 
 
 @dataclass

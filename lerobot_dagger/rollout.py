@@ -62,7 +62,8 @@ class EpisodeResult:
     states: list = field(default_factory=list, repr=False)
 
 
-def _frame(obs: dict, features: dict, decision: Decision, label, executed, proposal) -> dict:
+def make_frame(obs: dict, features: dict, decision: Decision, label, executed, proposal) -> dict:
+    """A recorder frame: the observation's features and the step's provenance (`label` / `proposal` None → NaN)."""
     frame = schema.observation_to_frame(obs, features)
     frame[schema.ACTION] = np.asarray(label if decision.labeled else executed, dtype=np.float32)
     frame[schema.INTERVENTION] = np.array([decision.intervention])
@@ -135,7 +136,7 @@ def run_episode(
             policy.reset()  # handover: the queued chunk was planned for a different situation
         expert_in_control = decision.expert_acts
         if features is not None:
-            frame = _frame(obs, features, decision, label, executed, proposal)
+            frame = make_frame(obs, features, decision, label, executed, proposal)
             frames.append(frame)
             if on_frame is not None:
                 on_frame(frame, t)
@@ -175,7 +176,7 @@ def label_from_state(env, expert, state, steps: int, features: dict[str, dict], 
     frames = []
     for k in range(steps):
         label = expert.act(sim.get_state())
-        frames.append(_frame(obs, features, _QUERY_LABEL, label, label, None))
+        frames.append(make_frame(obs, features, _QUERY_LABEL, label, label, None))
         if state.step + k + 1 >= episode_length:
             break
         try:

@@ -16,11 +16,11 @@ import pytest
 from fixtures import STATE_FEATURES, env_episodes, load_stock, record
 
 from lerobot_dagger import cli
-from lerobot_dagger.dataset_lock import DatasetLock, DatasetLockedError, lock_path
-from lerobot_dagger.integrity import EXIT_CORRUPT, EXIT_OK, EXIT_REPAIRABLE, DatasetCorruptError, verify
+from lerobot_dagger.dataset_lock import DatasetLock, lock_path
+from lerobot_dagger.integrity import EXIT_CORRUPT, EXIT_REPAIRABLE, DatasetCorruptError, verify
 from lerobot_dagger.provenance import read_episode_table, read_sidecar_rows
 from lerobot_dagger.recorder import DaggerRecorder, WriterOptions
-from lerobot_dagger.recovery import recover, repair
+from lerobot_dagger.recovery import recover
 
 HELPER = Path(__file__).with_name("recorder_kill_helper.py")
 SCENE = ["--scene.episode_length=12"]
@@ -68,30 +68,25 @@ def _torn_uncommitted_episode(root: Path, frames) -> None:
 
 
 # ------------------------------------------------------------------------------------------- one writer at a time
-def test_a_second_writer_is_refused_while_another_process_writes(tmp_path, frames, capsys):
-    """A real second process holds the dataset (recorder open, mid-episode): appends here are refused at once, with
-    its PID; after it is killed, its stale lock is taken over and every committed episode is there."""
-    root = tmp_path / "ds"
-    proc = subprocess.Popen([sys.executable, str(HELPER), str(root), "2", "mid_episode"], stdout=subprocess.PIPE,
-                            text=True, cwd=HELPER.parent, start_new_session=True)
+def test_a_second_writer_command_is_refused_with_exit_2(tmp_path, frames, capsys):
+    """(The refusal while a real second process writes, and the takeover of a dead holder's lock:
+    `test_recorder.test_sigkill_keeps_saved_episodes`.)"""
+    root = _dataset(tmp_path / "ds", frames, n=1)
+    before = _tree(root)
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time\nfrom lerobot_dagger.dataset_lock import DatasetLock\n"
+        f"DatasetLock({str(root)!r}, command='another writer').acquire()\nprint('locked', flush=True)\n"
+        "time.sleep(120)")], stdout=subprocess.PIPE, text=True)
     try:
-        assert proc.stdout.readline().strip() == "READY 2"
-        with pytest.raises(DatasetLockedError, match=rf"PID {proc.pid}.*recorder_kill_helper"):
-            DaggerRecorder.open(root)
-        assert cli.main(["record-demos", f"--root={root}", "--episodes=1", *SCENE]) == 2
-        assert f"PID {proc.pid}" in capsys.readouterr().err
-        before = _tree(root)
-        with pytest.raises(DatasetLockedError):
-            repair(root)
-        assert _tree(root) == before  # nothing written by the refused writers
-        assert verify(root).exit_code == EXIT_OK  # readers need no lock; the committed episodes are consistent
+        assert holder.stdout.readline().strip() == "locked"
+        for argv in (["record-demos", f"--root={root}", "--episodes=1", *SCENE], ["repair", str(root)]):
+            assert cli.main(argv) == 2
+            err = capsys.readouterr().err
+            assert f"PID {holder.pid}: another writer" in err and "Traceback" not in err
     finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    with DaggerRecorder.open(root) as rec:  # stale lock: taken over
-        record(rec, frames[2], round=2, strategy="bc", seed=7)
-    table = read_episode_table(root)
-    assert table["seed"].tolist() == [0, 1, 7] and load_stock(root).num_episodes == 3
+        holder.kill()
+        holder.wait()
+    assert _tree(root) == before
 
 
 def test_the_lock_is_reentrant_in_one_process_and_released_on_close(tmp_path, frames):

@@ -17,10 +17,11 @@ from fixtures import env_episodes, expert_window_frames, record
 from fixtures import load_stock as load
 
 from lerobot_dagger import schema
+from lerobot_dagger.dataset_lock import DatasetLockedError
 from lerobot_dagger.errors import DatasetMismatchError, FrameValidationError
 from lerobot_dagger.provenance import EpisodeMeta, episode_counts, read_episode_table
 from lerobot_dagger.recorder import DaggerRecorder, WriterOptions
-from lerobot_dagger.recovery import recover
+from lerobot_dagger.recovery import recover, repair
 
 HERE = Path(__file__).parent
 
@@ -215,13 +216,20 @@ def test_sigkill_keeps_saved_episodes(tmp_path, mode):
     try:
         line = proc.stdout.readline()
         assert line.startswith("READY 2"), line
+        # While it writes, a second writer is refused at once, naming its PID; nothing is written by the refusal.
+        before = {p: p.read_bytes() for p in root.rglob("*") if p.is_file()}
+        with pytest.raises(DatasetLockedError, match=rf"PID {proc.pid}.*recorder_kill_helper"):
+            DaggerRecorder.open(root)
+        with pytest.raises(DatasetLockedError):
+            repair(root)
+        assert {p: p.read_bytes() for p in root.rglob("*") if p.is_file()} == before
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == -signal.SIGKILL
-    with DaggerRecorder.open(root, features=FEATS, fps=50) as rec:  # recovers, then appends
+    with DaggerRecorder.open(root, features=FEATS, fps=50) as rec:  # the dead holder's lock is taken over; recovers
         n = rec._next_episode
         assert n in ((2, 3) if mode == "mid_save" else (2,))
         for f in expert_window_frames(make_env("transfer_cube"), 5):
