@@ -1,4 +1,4 @@
-"""Test session set-up: offline, headless, and small thread pools (the CI machine has 2 cores)."""
+"""Test session set-up: offline, headless, and one compute thread per pytest worker (CI: 2 workers, 2 cores)."""
 
 import os
 
@@ -6,6 +6,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+if "PYTEST_XDIST_WORKER" in os.environ:
+    # Two pytest workers on two cores: one compute thread each (inherited by the subprocesses tests start).
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 import pytest  # noqa: E402  (after the environment set-up above)
