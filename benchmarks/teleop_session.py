@@ -84,20 +84,56 @@ def main() -> None:
     print(f"  saved episodes {report.saved}; verify exit {verify(root).exit_code}; "
           f"episodes table: {read_episode_table(root)[['seed', 'length', 'n_expert_labels']].to_dict('records')}")
 
-    env = SceneSettings(task=args.task, obs_type="pixels_agent_pos", cameras=["top"]).make_env()
-    env.reset(seed=0)
-    first = frames[frames["episode_index"] == report.saved[0]]
-    for a in np.stack(first[schema.EXECUTED_ACTION].to_numpy())[:60]:
-        obs, *_ = env.step(a.astype(np.float32))
-    from PIL import Image
-
-    image = obs["pixels"]["top"] if "pixels" in obs else obs["top"]
-    Image.fromarray(np.asarray(image)).save(args.out / "teleop_takeover.png")
-    print(f"  wrote {args.out / 'teleop.rrd'} and {args.out / 'teleop_takeover.png'}")
+    first = np.stack(frames[frames["episode_index"] == report.saved[0]][schema.EXECUTED_ACTION].to_numpy())[:60]
+    png = args.out / "teleop_takeover.png"
+    if os.environ.get("DISPLAY"):
+        window_screenshot(scene, first, png)
+    else:
+        camera_render(args.task, first, png)
+    what = "the viewer window" if os.environ.get("DISPLAY") else "the top camera"
+    print(f"  wrote {args.out / 'teleop.rrd'} and {png} ({what})")
     (args.out / "teleop_session.json").write_text(json.dumps({
         "policy_ms_median": float(np.median(dt[~human])), "human_ms_median": float(np.median(dt[human])),
         "policy_ms_p95": float(np.percentile(dt[~human], 95)), "human_ms_p95": float(np.percentile(dt[human], 95)),
     }, indent=2))
+
+
+def camera_render(task: str, actions: np.ndarray, png: Path) -> None:
+    """The top camera after replaying `actions` from seed 0 (no display: what the scene looks like at takeover)."""
+    from PIL import Image
+
+    from lerobot_dagger.config import SceneSettings
+
+    env = SceneSettings(task=task, obs_type="pixels_agent_pos", cameras=["top"]).make_env()
+    env.reset(seed=0)
+    for a in actions:
+        obs, *_ = env.step(a.astype(np.float32))
+    image = obs["pixels"]["top"] if "pixels" in obs else obs["top"]
+    Image.fromarray(np.asarray(image)).save(png)
+    env.close()
+
+
+def window_screenshot(scene, actions: np.ndarray, png: Path) -> None:
+    """MuJoCo's viewer window as the session opens it (controls overlaid), after replaying `actions` from seed 0,
+    grabbed from the X display (works under Xvfb) and cropped to the window."""
+    from PIL import ImageGrab
+
+    from lerobot_dagger.config import TeleopSettings
+    from lerobot_dagger.teleop.session import open_viewer
+
+    env = scene.make_env()
+    env.reset(seed=0)
+    viewer = open_viewer(env, TeleopSettings(viewer="on", device="keyboard"))
+    for a in actions:
+        env.step(a.astype(np.float32))
+        viewer.sync()
+    time.sleep(0.5)
+    viewer.sync()
+    img = ImageGrab.grab(xdisplay=os.environ["DISPLAY"])
+    box = img.point(lambda v: 255 if v > 8 else 0).convert("L").getbbox()
+    img.crop(box).save(png)
+    viewer.close()
+    env.close()
 
 
 if __name__ == "__main__":

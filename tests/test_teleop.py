@@ -131,9 +131,9 @@ def test_the_viewer_window_opens_under_xvfb_and_gives_a_screenshot(checkpoint, t
         code = (
             "import os, numpy as np; os.environ['MUJOCO_GL']='glfw'\n"
             "from lerobot_dagger.config import SceneSettings, TeleopSettings\n"
-            "from lerobot_dagger.teleop.session import _open_viewer, screenshot\n"
+            "from lerobot_dagger.teleop.session import open_viewer, screenshot\n"
             "env = SceneSettings(episode_length=5).make_env(); env.reset(seed=0)\n"
-            "v = _open_viewer(env, TeleopSettings(viewer='on'))\n"
+            "v = open_viewer(env, TeleopSettings(viewer='on'))\n"
             f"screenshot(v, {str(tmp_path / 'shot.png')!r}); v.close()\n"
         )
         res = subprocess.run([sys.executable, "-c", code], env=os.environ | {"DISPLAY": display}, capture_output=True,

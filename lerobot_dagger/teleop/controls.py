@@ -33,7 +33,8 @@ KEY_MAP = {
     "space": "pause", "tab": "correct", "a": "arm", "s": "success", "f": "failure", "r": "rerecord",
     "backspace": "discard", "esc": "stop",
 }
-MOTION_KEYS = ("arrows: x / y", "shift / right shift: down / up", "left / right ctrl: close / open the gripper")
+MOTION_KEYS = {"arrows": "move x / y", "shift / right shift": "move down / up",
+               "left / right ctrl": "close / open the gripper"}
 
 
 @dataclass(frozen=True)
@@ -60,8 +61,8 @@ IDLE = Command()
 def controls_text(device: str) -> str:
     """The controls of `device` as a few lines (printed at start, logged to the view)."""
     if device in ("keyboard", "scripted"):
-        keys = ", ".join(f"{k} = {v}" for k, v in KEY_MAP.items())
-        return f"controls ({device}): {keys}; motion: " + "; ".join(MOTION_KEYS)
+        keys = ", ".join(f"{k} = {v}" for k, v in {**KEY_MAP, **MOTION_KEYS}.items())
+        return f"controls ({device}): {keys}"
     if device == "gamepad":
         return ("controls (gamepad, LeRobot's mapping): left stick x / y, right stick z; RB held = take over "
                 "(release = hand back); Y success, A failure, X re-record; LT / RT close / open the gripper")

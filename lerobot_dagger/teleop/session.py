@@ -36,7 +36,7 @@ from lerobot_dagger.policy_runner import PolicyRunner
 from lerobot_dagger.provenance import EpisodeMeta
 from lerobot_dagger.rollout import make_frame
 from lerobot_dagger.strategies.base import Decision
-from lerobot_dagger.teleop.controls import controls_text
+from lerobot_dagger.teleop.controls import KEY_MAP, MOTION_KEYS, controls_text
 from lerobot_dagger.teleop.operator import HumanArms
 
 logger = logging.getLogger(__name__)
@@ -80,7 +80,7 @@ def run_teleop(
     arms = HumanArms(env.unwrapped.model, step_size=teleop.step_size, rotation_step=teleop.rotation_step,
                      gripper_step=teleop.gripper_step)
     print(controls_text(device.name), flush=True)
-    viewer = _open_viewer(env, teleop)
+    viewer = open_viewer(env, teleop)
     report = TeleopReport()
     params = {"type": "teleop", "device": device.name, "step_size": teleop.step_size,
               "handover_steps": teleop.handover_steps}
@@ -196,7 +196,7 @@ class _Pacer:
             self.next = max(self.next + self.period, time.perf_counter())
 
 
-def _open_viewer(env, teleop: TeleopSettings):
+def open_viewer(env, teleop: TeleopSettings):
     """MuJoCo's passive viewer on the scene's model and data when a display exists (`teleop.viewer`)."""
     import os
 
@@ -211,7 +211,8 @@ def _open_viewer(env, teleop: TeleopSettings):
         viewer = mujoco.viewer.launch_passive(env.unwrapped.model, env.unwrapped.data, show_left_ui=False,
                                               show_right_ui=False)
         with contextlib.suppress(Exception):  # the controls, overlaid on the window
-            viewer.set_texts((None, None, "controls", controls_text(teleop.device).split(": ", 1)[1]))
+            keys = {**KEY_MAP, **MOTION_KEYS}
+            viewer.set_texts((None, None, "\n".join(keys), "\n".join(keys.values())))
         return viewer
     logger.warning("MuJoCo's viewer could not open on DISPLAY=%s; go on with the rerun view", os.environ["DISPLAY"])
     return None
