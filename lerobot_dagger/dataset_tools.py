@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from lerobot_dagger import schema
+from lerobot_dagger.dataset_lock import DatasetLock
 from lerobot_dagger.errors import DatasetMismatchError
 from lerobot_dagger.lerobot_compat.dataset_fixes import fix_meta_episode_pointers, restore_nans
 from lerobot_dagger.provenance import (
@@ -254,10 +255,16 @@ def aggregate(
     otherwise `DatasetMismatchError` before anything is written. LeRobot 0.6.1's stale meta pointers are
     repaired (`lerobot_compat.dataset_fixes`), so `delete_episodes` / `split_dataset` work on the result.
     """
-    from lerobot.datasets import aggregate_datasets
 
     sources = [Path(s) for s in sources]
     out_root = Path(out_root)
+    with DatasetLock(out_root, command=f"aggregate into {out_root}"):
+        return _aggregate(sources, out_root, repo_id=repo_id, rounds=rounds, backfill=backfill)
+
+
+def _aggregate(sources, out_root: Path, *, repo_id: str, rounds, backfill) -> Path:
+    from lerobot.datasets import aggregate_datasets
+
     if out_root.exists():
         raise FileExistsError(f"{out_root} exists; aggregate writes a new dataset")
     if not sources:
@@ -308,10 +315,16 @@ def delete_episodes(root: str | Path, episode_indices, out_root: str | Path, *, 
     `repo_id` defaults to "<source repo_id>_del". Raises `ValueError` (LeRobot's) for unknown indices, an empty list
     or deleting every episode, before anything is written.
     """
+
+    root, out_root = Path(root), Path(out_root)
+    with DatasetLock(out_root, command=f"delete_episodes into {out_root}"):
+        return _delete_episodes(root, episode_indices, out_root, repo_id)
+
+
+def _delete_episodes(root: Path, episode_indices, out_root: Path, repo_id: str | None) -> Path:
     from lerobot.datasets import LeRobotDataset
     from lerobot.datasets.dataset_tools import delete_episodes as lerobot_delete_episodes
 
-    root, out_root = Path(root), Path(out_root)
     if out_root.exists():
         raise FileExistsError(f"{out_root} exists; delete_episodes writes a new dataset")
     drop = sorted({int(e) for e in episode_indices})
