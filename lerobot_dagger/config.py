@@ -155,6 +155,9 @@ class TeleopSettings:
     device: str = "keyboard"
     # The scripted device's events: a JSON list of {"step", "event"} / {"step", "move", "gripper", "steps"}.
     events: Path | None = None
+    # The arm driven first (left | right); the keyboard's `a` switches (LeRobot's gamepad mapping has no free
+    # button: a gamepad drives this arm).
+    arm: str = "left"
     # Metres per control step at full deflection (0.004 m at 50 Hz = 0.2 m/s).
     step_size: float = 0.004
     # Radians per control step at full deflection (SpaceMouse twists).
@@ -173,6 +176,7 @@ class TeleopSettings:
     def validate(self) -> None:
         _require(self.device in TELEOP_DEVICES, "teleop.device", self.device, f"one of {list(TELEOP_DEVICES)}")
         _require(self.viewer in VIEWER_MODES, "teleop.viewer", self.viewer, f"one of {list(VIEWER_MODES)}")
+        _require(self.arm in ("left", "right"), "teleop.arm", self.arm, "'left' or 'right'")
         for name in ("step_size", "rotation_step", "gripper_step"):
             value = getattr(self, name)
             _require(isinstance(value, (int, float)) and math.isfinite(value) and value > 0, f"teleop.{name}",

@@ -29,14 +29,16 @@ class HumanArms:
         step_size: metres per control step at full deflection of `Command.move`.
         rotation_step: radians per control step at full deflection of `Command.rotate`.
         gripper_step: normalized opening per control step of a gripper command.
+        arm: the arm driven first ("left" / "right").
     """
 
-    def __init__(self, model: mujoco.MjModel, *, step_size: float, rotation_step: float, gripper_step: float):
+    def __init__(self, model: mujoco.MjModel, *, step_size: float, rotation_step: float, gripper_step: float,
+                 arm: str = ARMS[0]):
         self.ik = BimanualIK(model)
         self.step_size, self.rotation_step, self.gripper_step = step_size, rotation_step, gripper_step
         self._q = model.qpos0.copy()
         self._q[: len(START_ARM_POSE)] = START_ARM_POSE
-        self.arm = ARMS[0]
+        self.arm = arm
         self.targets: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self.command = np.zeros(14)
 

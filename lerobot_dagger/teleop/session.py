@@ -78,7 +78,7 @@ def run_teleop(
     env = scene.make_env()
     policy = PolicyRunner(checkpoint, "cpu")
     arms = HumanArms(env.unwrapped.model, step_size=teleop.step_size, rotation_step=teleop.rotation_step,
-                     gripper_step=teleop.gripper_step)
+                     gripper_step=teleop.gripper_step, arm=teleop.arm)
     print(controls_text(device.name), flush=True)
     viewer = open_viewer(env, teleop)
     report = TeleopReport()
