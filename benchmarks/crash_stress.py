@@ -5,9 +5,9 @@
 
 Each kill: a `record-demos` process appends `--episodes` expert demonstrations to one shared dataset (1 or 2 env
 processes, drawn per kill), is sent SIGKILL or SIGINT (drawn) at a uniform random moment in the first
-`--window` seconds after it took the dataset's writer lock, and then the dataset is checked with
-`integrity.verify` (what was left: consistent, repairable, corrupt). The next append (the next kill's process)
-rolls it back itself. Before each kill, every committed episode's data file is hashed; at the end each must still
+`--window` seconds after its first episode was committed (so that the kill lands among its appends), and then the
+dataset is checked with `integrity.verify` (what was left: consistent, repairable, corrupt). The next append (the
+next kill's process) rolls it back itself. Before each kill, every committed episode's data file is hashed; at the end each must still
 be there, byte for byte ("episodes lost", target 0), after a final clean append and `verify`. Each race starts two
 appends at once: one must be refused (exit 2, naming the holder) or run after the other; nothing may be lost.
 Prints kills survived, episodes lost, files rolled back, the verify outcomes and the exit codes seen; writes the
@@ -64,13 +64,34 @@ def wait_for_lock(root: Path, pid: int, timeout: float) -> bool:
     return False
 
 
+def default_sigint() -> None:
+    """In the child: Ctrl-C's default action (a shell's background jobs start with SIGINT ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def wait_for_commit(root: Path, before: int, proc, timeout: float) -> bool:
+    """Wait until the sidecar lists more than `before` episodes (or `proc` ended)."""
+    from lerobot_dagger.provenance import read_sidecar_rows
+
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            if len(read_sidecar_rows(root) or []) > before:
+                return True
+        except Exception:  # noqa: BLE001,S110  (read while being replaced: try again)
+            pass
+        time.sleep(0.01)
+    return False
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--kills", type=int, default=50)
     ap.add_argument("--races", type=int, default=5, help="two concurrent appends, this many times")
     ap.add_argument("--episodes", type=int, default=4, help="episodes per append")
     ap.add_argument("--length", type=int, default=80, help="episode length (steps)")
-    ap.add_argument("--window", type=float, default=4.0, help="kill within this many seconds of taking the lock")
+    ap.add_argument("--window", type=float, default=1.5,
+                    help="kill within this many seconds of the append's first committed episode")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("outputs/crash_stress"))
     args = ap.parse_args()
@@ -88,9 +109,12 @@ def main() -> None:
         sig = [signal.SIGKILL, signal.SIGINT][int(rng.integers(2))]
         num_envs = int(rng.integers(1, 3))
         delay = float(rng.uniform(0, args.window))
+        before = len(committed_hashes(root)) if root.exists() else 0
         proc = subprocess.Popen(append_cmd(root, k + 1, args.episodes, num_envs, args.length), env=ENV,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                                preexec_fn=default_sigint)
         locked = wait_for_lock(root, proc.pid, 120)
+        started = wait_for_commit(root, before, proc, 120)  # the append is under way: its first episode committed
         time.sleep(delay)
         finished_first = proc.poll() is not None
         if not finished_first and sig == signal.SIGKILL:
@@ -106,7 +130,8 @@ def main() -> None:
         changed = [e for e, h in known.items() if now.get(e) != h]
         known |= now
         rows.append({"kill": k, "signal": signal.Signals(sig).name, "num_envs": num_envs, "delay_s": round(delay, 3),
-                     "locked": locked, "finished_before_kill": finished_first, "returncode": proc.returncode,
+                     "locked": locked, "started": started, "finished_before_kill": finished_first,
+                     "returncode": proc.returncode, "saved_by_killed_append": len(now) - before,
                      "verify": None if rep is None else rep.exit_code,
                      "uncommitted_left": 0 if rep is None else len(rep.uncommitted),
                      "corrupt": [] if rep is None else rep.corrupt, "committed": len(now), "lost_or_changed": changed,
@@ -143,7 +168,10 @@ def main() -> None:
           f"(0 consistent, 3 repairable: rolled back by the next writer, 4 corrupt)")
     print(f"  uncommitted files left by kills (rolled back by the next append): "
           f"{sum(r['uncommitted_left'] for r in rows)}")
-    print(f"  exit codes: {dict(Counter(r['returncode'] for r in rows))}; SIGINT tracebacks: "
+    saved = dict(sorted(Counter(r["saved_by_killed_append"] for r in rows).items()))
+    print(f"  episodes the killed appends had committed (count: appends): {saved}")
+    print(f"  exit codes: {dict(Counter(r['returncode'] for r in rows))} (130: SIGINT handled, -9: SIGKILL); "
+          f"SIGINT tracebacks: "
           f"{sum(r['traceback_on_sigint'] for r in rows)}")
     print(f"  races: return codes {[r['returncodes'] for r in races]}, refused with the holder named: "
           f"{sum(sum(r['refused_naming_holder']) for r in races)}")

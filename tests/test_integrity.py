@@ -196,7 +196,9 @@ def test_ctrl_c_exits_130_saying_how_many_episodes_were_saved(tmp_path):
     were saved, and leaves a consistent dataset. (User errors: exit 2, one line, `test_commands`.)"""
     root = tmp_path / "ds"
     proc = subprocess.Popen([sys.executable, "-m", "lerobot_dagger.cli", "record-demos", f"--root={root}",
-                             "--episodes=200", "--scene.episode_length=40"], stderr=subprocess.PIPE, text=True)
+                             "--episodes=200", "--scene.episode_length=40"], stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # not ignored, as in a
+    # shell's background jobs
     deadline = time.time() + 120
     while time.time() < deadline and not (root / "meta/dagger_episodes.parquet").exists():
         time.sleep(0.2)
