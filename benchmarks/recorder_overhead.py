@@ -184,6 +184,26 @@ def main() -> None:
                 f"overhead {100 * (cmed[v] / cmed['baseline'] - 1):+6.1f} %"
             )
         cenv.close()
+
+        # Part 1c: the commit itself, synchronous, with and without fsync (what `WriterOptions.durable` costs per
+        # episode, free of the loop's load noise): the same recorded frames saved again and again, alternating.
+        frames = result.frames
+        commit: dict[bool, list[float]] = {True: [], False: []}
+        recs = {d: DaggerRecorder.create(tmp / f"commit_{d}", repo_id="local/bench", fps=50, features=feats,
+                                         task="cube", writer=WriterOptions(background=False, durable=d))
+                for d in (True, False)}
+        for i in range(4 * args.episodes):
+            durable = bool(i % 2)
+            for frame in frames:
+                recs[durable].add_frame(frame)
+            t0 = time.perf_counter()
+            recs[durable].save_episode(EpisodeMeta(round=0, strategy="bc", seed=i))
+            commit[durable].append(time.perf_counter() - t0)
+        for rec in recs.values():
+            rec.close()
+        print(f"commit of one {len(frames)}-frame episode (synchronous save_episode, {2 * args.episodes} each, "
+              f"alternating): durable (fsync) median {np.median(commit[True]) * 1e3:.1f} ms, "
+              f"not durable {np.median(commit[False]) * 1e3:.1f} ms")
         if args.video_frames <= 0:
             return
 
