@@ -183,11 +183,10 @@ def main() -> None:
                 f"  {v:<11} median {cmed[v]:6.2f} s  min {min(cres[v]):6.2f} s  "
                 f"overhead {100 * (cmed[v] / cmed['baseline'] - 1):+6.1f} %"
             )
-        cenv.close()
 
         # Part 1c: the commit itself, synchronous, with and without fsync (what `WriterOptions.durable` costs per
         # episode, free of the loop's load noise): the same recorded frames saved again and again, alternating.
-        frames = result.frames
+        frames = run_episode(cenv, 999, strategy=strategy, expert=expert, features=feats).frames
         commit: dict[bool, list[float]] = {True: [], False: []}
         recs = {d: DaggerRecorder.create(tmp / f"commit_{d}", repo_id="local/bench", fps=50, features=feats,
                                          task="cube", writer=WriterOptions(background=False, durable=d))
@@ -204,6 +203,7 @@ def main() -> None:
         print(f"commit of one {len(frames)}-frame episode (synchronous save_episode, {2 * args.episodes} each, "
               f"alternating): durable (fsync) median {np.median(commit[True]) * 1e3:.1f} ms, "
               f"not durable {np.median(commit[False]) * 1e3:.1f} ms")
+        cenv.close()
         if args.video_frames <= 0:
             return
 
