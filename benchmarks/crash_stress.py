@@ -9,8 +9,9 @@ processes, drawn per kill), is sent SIGKILL or SIGINT (drawn) at a uniform rando
 dataset is checked with `integrity.verify` (what was left: consistent, repairable, corrupt). The next append (the
 next kill's process) rolls it back itself. Before each kill, every committed episode's data file is hashed; at the
 end each must still be there, byte for byte ("episodes lost", target 0), after a final clean append and `verify`.
-Each race starts two appends at once: one must be refused (exit 2, naming the holder) or run after the other; nothing may be lost.
-Prints kills survived, episodes lost, files rolled back, the verify outcomes and the exit codes seen; writes the
+Each race starts two appends at once: one must be refused (exit 2, naming the holder) or run after the other;
+nothing may be lost. Prints kills survived, episodes lost, files rolled back, the verify outcomes and the exit codes
+seen; writes the
 rows to `<out>/crash_stress.jsonl`.
 """
 
