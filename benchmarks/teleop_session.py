@@ -119,7 +119,7 @@ def window_screenshot(scene, actions: np.ndarray, png: Path) -> None:
     from PIL import ImageGrab
 
     from lerobot_dagger.config import TeleopSettings
-    from lerobot_dagger.teleop.session import open_viewer
+    from lerobot_dagger.teleop.session import close_viewer, open_viewer
 
     env = scene.make_env()
     env.reset(seed=0)
@@ -132,7 +132,7 @@ def window_screenshot(scene, actions: np.ndarray, png: Path) -> None:
     img = ImageGrab.grab(xdisplay=os.environ["DISPLAY"])
     box = img.point(lambda v: 255 if v > 8 else 0).convert("L").getbbox()
     img.crop(box).save(png)
-    viewer.close()
+    close_viewer(viewer)
     env.close()
 
 

@@ -22,8 +22,11 @@ the data are identical for any N.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import logging
 import multiprocessing
+import signal
+import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
@@ -290,7 +293,36 @@ def iter_episodes(spec: RolloutSpec, seeds: Sequence[int], num_envs: int = 1, on
             yield worker.run(seed, on_frame=on_frame)
         return
     context = multiprocessing.get_context("spawn")  # torch and MuJoCo GL contexts do not survive fork
-    with concurrent.futures.ProcessPoolExecutor(
-        max_workers=min(num_envs, len(seeds)), mp_context=context, initializer=_init_process, initargs=(spec,)
-    ) as pool:
-        yield from pool.map(_run_in_process, seeds)
+    with _sigint_between_episodes() as interrupted:
+        pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=min(num_envs, len(seeds)), mp_context=context, initializer=_init_process, initargs=(spec,)
+        )
+        try:
+            for result in pool.map(_run_in_process, seeds):
+                if interrupted():
+                    break
+                yield result
+                if interrupted():
+                    break
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)  # running episodes finish, queued ones never start
+    if interrupted():
+        raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _sigint_between_episodes():
+    """While a process pool runs, Ctrl-C sets a flag (checked between episodes) instead of raising at once: a
+    `KeyboardInterrupt` raised inside `concurrent.futures`' own locking leaves its shutdown lock held, and the pool's
+    cleanup then deadlocks (found by `benchmarks/crash_stress.py`). Yields the flag's reader."""
+    hit: list[bool] = []
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is not (
+        signal.default_int_handler
+    ):
+        yield lambda: bool(hit)  # not ours to change (another thread, or Ctrl-C ignored / handled by the caller)
+        return
+    signal.signal(signal.SIGINT, lambda *_: hit.append(True))
+    try:
+        yield lambda: bool(hit)
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)

@@ -192,11 +192,13 @@ def test_every_committed_episode_is_durable_before_its_commit(tmp_path, frames, 
 
 # ------------------------------------------------------------------------------------------ exit codes, Ctrl-C
 def test_ctrl_c_exits_130_saying_how_many_episodes_were_saved(tmp_path):
-    """A real process: SIGINT during record-demos stops cleanly (no traceback), exit 130, says how many episodes
-    were saved, and leaves a consistent dataset. (User errors: exit 2, one line, `test_commands`.)"""
+    """A real process: SIGINT during record-demos with two env processes stops cleanly (no traceback, no deadlock
+    in the process pool), exit 130, says how many episodes were saved, and leaves a consistent dataset. (User
+    errors: exit 2, one line, `test_commands`.)"""
     root = tmp_path / "ds"
     proc = subprocess.Popen([sys.executable, "-m", "lerobot_dagger.cli", "record-demos", f"--root={root}",
-                             "--episodes=200", "--scene.episode_length=40"], stderr=subprocess.PIPE, text=True,
+                             "--episodes=200", "--scene.episode_length=40", "--collection.num_envs=2"],
+                            stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # not ignored, as in a
     # shell's background jobs
     deadline = time.time() + 120

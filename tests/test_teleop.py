@@ -124,17 +124,22 @@ def test_the_teleop_command_refuses_what_it_cannot_do_before_writing(checkpoint,
 
 
 @pytest.mark.skipif(shutil.which("Xvfb") is None, reason="Xvfb is not installed: no X server for the real viewer")
-def test_the_viewer_window_opens_under_xvfb_and_gives_a_screenshot(checkpoint, tmp_path):
-    display = ":97"
-    xvfb = subprocess.Popen(["Xvfb", display, "-screen", "0", "1024x768x24"], stderr=subprocess.DEVNULL)
+def test_the_viewer_window_opens_under_xvfb_and_gives_a_screenshot(tmp_path):
+    """The session's viewer (MuJoCo's passive viewer, controls overlaid) on a real X server; the screen is grabbed
+    from the X display."""
+    xvfb = subprocess.Popen(["Xvfb", "-displayfd", "1", "-screen", "0", "1024x768x24"], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
     try:
+        display = ":" + xvfb.stdout.readline().strip()  # Xvfb picks a free display and says which once it is ready
         code = (
-            "import os, numpy as np; os.environ['MUJOCO_GL']='glfw'\n"
+            "import os, time\nos.environ['MUJOCO_GL'] = 'glfw'\n"
+            "from PIL import ImageGrab\n"
             "from lerobot_dagger.config import SceneSettings, TeleopSettings\n"
-            "from lerobot_dagger.teleop.session import open_viewer, screenshot\n"
+            "from lerobot_dagger.teleop.session import close_viewer, open_viewer\n"
             "env = SceneSettings(episode_length=5).make_env(); env.reset(seed=0)\n"
             "v = open_viewer(env, TeleopSettings(viewer='on'))\n"
-            f"screenshot(v, {str(tmp_path / 'shot.png')!r}); v.close()\n"
+            "for _ in range(20):\n    v.sync(); time.sleep(0.05)\n"
+            f"ImageGrab.grab(xdisplay={display!r}).save({str(tmp_path / 'shot.png')!r}); close_viewer(v)\n"
         )
         res = subprocess.run([sys.executable, "-c", code], env=os.environ | {"DISPLAY": display}, capture_output=True,
                              text=True, timeout=120)
@@ -142,6 +147,7 @@ def test_the_viewer_window_opens_under_xvfb_and_gives_a_screenshot(checkpoint, t
         from PIL import Image
 
         img = np.asarray(Image.open(tmp_path / "shot.png"))
-        assert img.shape[:2] == (480, 640) and img.std() > 5
+        assert img.shape[:2] == (768, 1024) and img.std() > 5  # the scene and the overlay, not a blank screen
     finally:
         xvfb.kill()
+        xvfb.wait()

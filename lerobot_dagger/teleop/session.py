@@ -23,7 +23,6 @@ import contextlib
 import logging
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -111,8 +110,7 @@ def run_teleop(
     except KeyboardInterrupt:
         raise Interrupted(f"{len(report.saved)} teleop episodes saved; the episode in progress was discarded") from None
     finally:
-        if viewer is not None:
-            viewer.close()
+        close_viewer(viewer)
         env.close()
     return report
 
@@ -218,14 +216,13 @@ def open_viewer(env, teleop: TeleopSettings):
     return None
 
 
-def screenshot(viewer, path: str | Path, size: tuple[int, int] = (480, 640)) -> Path:
-    """Save what the passive `viewer` shows (its scene, rendered offscreen at `size` (H, W)) as a PNG."""
-    import mujoco
-    from PIL import Image
-
-    with viewer.lock():
-        renderer = mujoco.Renderer(viewer.m, *size)
-        renderer.update_scene(viewer.d, viewer.cam)
-        Image.fromarray(renderer.render()).save(path)
-        renderer.close()
-    return Path(path)
+def close_viewer(viewer) -> None:
+    """Close the passive viewer and wait for its render thread to stop (bounded): a process that exits while that
+    thread still tears down its GL context segfaults at exit under X (seen under Xvfb)."""
+    if viewer is None:
+        return
+    viewer.close()
+    deadline = time.perf_counter() + 5.0
+    while viewer.is_running() and time.perf_counter() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.2)  # the thread's last GL calls after is_running() turns False
