@@ -4,11 +4,11 @@
         [--out outputs/teleop]
 
 Runs `lerobot-dagger teleop`'s session (`teleop.session.run_teleop`) with the scripted device, not paced
-(`realtime=False`), on `--episodes` seeds: the policy acts, the script takes over at step 60, moves the driven
-arm's tool up for 30 steps, hands back at step 120. It reports the wall time per control step (policy proposal +
-IK + physics + recording + the rerun live view), split by who was in control, against the 20 ms a 50 Hz real-time
-session allows; writes the live view to `<out>/teleop.rrd` and a top-camera render of the scene at the takeover
-(`<out>/teleop_takeover.png`; the MuJoCo window itself needs a display).
+(`realtime=False`), on `--episodes` seeds, each to its time limit: the policy acts, the script takes over at step
+60, moves the driven arm's tool up for 30 steps, hands back at step 120. It reports the wall time per control step
+(policy proposal + IK + physics + recording + the rerun live view), split by who was in control, against the 20 ms
+a 50 Hz real-time session allows; writes the live view to `<out>/teleop.rrd` and, with a display (Xvfb works), a
+screenshot of MuJoCo's viewer window at the takeover (`<out>/teleop_takeover.png`; without one, the top camera).
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ def main() -> None:
     from lerobot_dagger.teleop.session import run_teleop
 
     args.out.mkdir(parents=True, exist_ok=True)
-    scene, collection = SceneSettings(task=args.task), CollectionSettings(post_success_steps=50)
+    scene = SceneSettings(task=args.task)
+    collection = CollectionSettings(post_success_steps=scene.episode_length)  # every episode runs its full length
     teleop = TeleopSettings(device="scripted", realtime=False, viewer="off")
     ticks = []  # (wall time of the step, human in control)
 
