@@ -160,7 +160,7 @@ def main() -> None:
 
     kills = [r for r in rows if not r["finished_before_kill"]]
     print(f"crash stress: {args.kills} appends of {args.episodes} x {args.length}-step demos, killed within "
-          f"{args.window} s of taking the lock (seed {args.seed}), {args.races} races of two writers, "
+          f"{args.window} s of its first commit (seed {args.seed}), {args.races} races of two writers, "
           f"{os.cpu_count()} CPUs, {time.perf_counter() - t_start:.0f} s")
     print(f"  kills delivered: {len(kills)} ({Counter(r['signal'] for r in kills)}; "
           f"{Counter(r['num_envs'] for r in kills)} env processes); appends that finished first: "
