@@ -176,9 +176,6 @@ def _drop_episodes(root: Path, rep: IntegrityReport) -> list[int]:
         sidecar = [r | {"episode_index": shift[int(r["episode_index"])][0]} for r in sidecar
                    if int(r["episode_index"]) in shift]
         write_sidecar(root, sidecar)
-    for r in keep:
-        e, s = shift[int(r["episode_index"])]
-        r["episode_index"], r["dataset_from_index"], r["dataset_to_index"] = e, s, s + int(r["length"])
     return dropped
 
 
