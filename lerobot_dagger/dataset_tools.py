@@ -12,12 +12,14 @@ import json
 import os
 import shutil
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from lerobot_dagger import schema
+from lerobot_dagger import adoption, schema
+from lerobot_dagger.adoption import BACKFILL_MODES, backfill_mode
 from lerobot_dagger.dataset_lock import DatasetLock
 from lerobot_dagger.errors import DatasetMismatchError
 from lerobot_dagger.lerobot_compat.dataset_fixes import fix_meta_episode_pointers, restore_nans
@@ -33,10 +35,7 @@ from lerobot_dagger.provenance import (
     write_info_backup,
     write_sidecar,
 )
-from lerobot_dagger.validation import LEROBOT_DEFAULT_KEYS, feature_mismatches
-
-#: How the DAgger columns are filled for datasets that lack them.
-BACKFILL_MODES = ("demo", "rollout")
+from lerobot_dagger.validation import feature_mismatches
 
 
 def training_dataset(root: str | Path, *, rounds=None, up_to: int | None = None, repo_id: str | None = None, **kwargs):
@@ -57,40 +56,11 @@ def training_dataset(root: str | Path, *, rounds=None, up_to: int | None = None,
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Backfill
+# Backfill (into a copy)
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def _backfill_columns(df: pd.DataFrame, mode: str, dagger_round: int) -> dict[str, np.ndarray]:
-    """DAgger columns for frames of a plain demo (`mode="demo"`: the expert acted and labelled every frame) or of a
-    `lerobot-rollout --strategy.type=dagger` dataset (`mode="rollout"`: `intervention` True = human correction,
-    whose `action` is the teleop label; else the policy acted, no label)."""
-    n = len(df)
-    action = np.stack(df[schema.ACTION].to_numpy()).astype(np.float32)
-    nan = np.full_like(action, np.nan)
-    if mode == "demo":
-        iv = np.zeros(n, bool)
-        cs = np.full(n, int(schema.ControlSource.EXPERT), np.int64)
-        el = np.ones(n, bool)
-        pol, exp, seg = nan, action, np.full(n, int(schema.Segment.NONE), np.int64)
-    elif mode == "rollout":
-        iv = df[schema.INTERVENTION].to_numpy(bool).reshape(-1)
-        cs = np.where(iv, int(schema.ControlSource.HUMAN), int(schema.ControlSource.POLICY)).astype(np.int64)
-        el = iv.copy()
-        pol = np.where(iv[:, None], np.nan, action).astype(np.float32)
-        exp = np.where(iv[:, None], action, np.nan).astype(np.float32)
-        seg = np.where(iv, int(schema.Segment.CORRECTION), int(schema.Segment.NONE)).astype(np.int64)
-    else:
-        raise ValueError(f"backfill mode {mode!r}; expected one of {BACKFILL_MODES}")
-    return {
-        schema.INTERVENTION: iv, schema.CONTROL_SOURCE: cs, schema.EXPERT_LABELED: el,
-        schema.POLICY_ACTION: pol, schema.EXPERT_ACTION: exp, schema.EXECUTED_ACTION: action,
-        schema.GATE_SCORE: np.full(n, np.nan, np.float32), schema.SEGMENT: seg,
-        schema.DAGGER_ROUND: np.full(n, int(dagger_round), np.int64),
-    }
-
-
-def _copy_tree(src: Path, dst: Path) -> None:
+def copy_dataset(src: Path, dst: Path) -> None:
     """Copy a dataset; videos are hard-linked where possible (they are only ever replaced, never edited)."""
 
     def link_or_copy(s, d):
@@ -106,79 +76,16 @@ def _copy_tree(src: Path, dst: Path) -> None:
                     ignore=shutil.ignore_patterns("images", "tmp*", ".*.tmp-*", ".cache"))
 
 
-
-def _backfill_features(src: Path, feats: dict, mode: str | None, target_features: dict | None) -> list[str]:
-    """Add the missing DAgger features to `feats` (in place) and take the names of `target_features`;
-    returns the added keys. Raises before anything is written if dtypes / shapes disagree."""
-    dagger = schema.dagger_features()
-    new_keys = [k for k in schema.DAGGER_KEYS if k not in feats]
-    if new_keys and mode is None:
-        raise ValueError(f"{src} lacks the DAgger features {new_keys}; give a backfill mode ({BACKFILL_MODES})")
-    for k in new_keys:
-        same_as_action = dagger[k]["shape"] == dagger[schema.ACTION]["shape"]
-        feats[k] = {**dagger[k], "names": feats[schema.ACTION]["names"]} if same_as_action else dict(dagger[k])
-    if target_features:
-        shared = {k: v for k, v in target_features.items() if k in feats}
-        diffs = feature_mismatches(shared, {k: feats[k] for k in shared}, names=False)
-        if diffs:
-            raise DatasetMismatchError(f"{src}: " + "; ".join(diffs))
-        for k, spec in shared.items():
-            if k not in LEROBOT_DEFAULT_KEYS:
-                feats[k]["names"] = spec.get("names")
-    return new_keys
-
-
 def _backfill_dataset(src: Path, dst: Path, *, mode: str | None, dagger_round: int | None,
-                      target_features: dict[str, dict] | None) -> None:
-    """Copy `src` to `dst`, adding missing DAgger columns (per `mode`), setting `dagger_round` (if given) and the
-    feature `names` of `target_features` (names are metadata only; LeRobot's merge compares them)."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-    from lerobot.datasets.compute_stats import aggregate_stats, compute_episode_stats
-    from lerobot.datasets.feature_utils import get_hf_features_from_features
-    from lerobot.datasets.io_utils import load_stats, write_stats
+                      target_features: dict[str, dict] | None, robot_type: str | None) -> None:
+    """Copy `src` to `dst`, adding missing DAgger columns (per `mode`), setting `dagger_round` (if given), the
+    feature `names` of `target_features` (`adoption.backfill`) and `robot_type`."""
+    from lerobot.datasets.io_utils import write_stats
 
-    _copy_tree(src, dst)
-    info = json.loads((dst / "meta/info.json").read_text())
-    feats = info["features"]
-    new_keys = _backfill_features(src, feats, mode, target_features)
-    # LeRobot's loader turns JSON shape lists into tuples, and `(1,)` selects a scalar column.
-    hf_features = get_hf_features_from_features({k: {**v, "shape": tuple(v["shape"])} for k, v in feats.items()})
-    recompute = set(new_keys) | ({schema.DAGGER_ROUND} if dagger_round is not None else set())
-    rec_feats = {k: feats[k] for k in recompute}
-    ep_stats: dict[int, dict] = {}
-    for p in sorted((dst / "data").rglob("*.parquet")):
-        table = pq.read_table(p)
-        keep = [c for c in (schema.ACTION, schema.INTERVENTION, "episode_index") if c in table.column_names]
-        df = table.select(keep).to_pandas()
-        cols = _backfill_columns(df, mode, dagger_round or 0) if new_keys else {}
-        if dagger_round is not None:
-            cols[schema.DAGGER_ROUND] = np.full(len(df), int(dagger_round), np.int64)
-        cols = {k: v for k, v in cols.items() if k in recompute}
-        for k, v in cols.items():
-            if v.ndim > 1:  # LeRobot stores vectors as fixed_size_list
-                arr = pa.FixedSizeListArray.from_arrays(pa.array(v.astype(np.float32).ravel()), v.shape[1])
-            else:
-                arr = pa.array(v)
-            if k in table.column_names:
-                table = table.set_column(table.schema.get_field_index(k), k, arr)
-            else:
-                table = table.append_column(k, arr)
-        eps = df["episode_index"].to_numpy()
-        for ep in np.unique(eps):
-            m = eps == ep
-            ep_stats[int(ep)] = compute_episode_stats({k: cols[k][m] for k in recompute}, rec_feats)
-        table = table.select([k for k in hf_features if k in table.column_names])
-        atomic_write_parquet(p, table.cast(hf_features.arrow_schema))
-    # Per-episode stats columns of the new features, then the dataset stats.
-    for p in sorted((dst / "meta/episodes").rglob("*.parquet")):
-        df = pd.read_parquet(p)
-        for k in recompute:
-            for stat in next(iter(ep_stats.values()))[k]:
-                df[f"stats/{k}/{stat}"] = [np.asarray(ep_stats[int(e)][k][stat]).tolist() for e in df["episode_index"]]
-        atomic_write_parquet(p, pa.Table.from_pandas(df, preserve_index=False))
-    stats = load_stats(dst) or {}
-    stats.update(aggregate_stats([{k: s[k] for k in recompute} for s in ep_stats.values()]) if ep_stats else {})
+    copy_dataset(src, dst)
+    info, stats, _ = adoption.backfill(dst, mode=mode, dagger_round=dagger_round, target_features=target_features,
+                                       write=atomic_write_parquet)
+    info["robot_type"] = robot_type
     write_stats(stats, dst)
     atomic_write_bytes(dst / "meta/info.json", json.dumps(info, indent=4).encode())
 
@@ -189,11 +96,13 @@ def _backfill_dataset(src: Path, dst: Path, *, mode: str | None, dagger_round: i
 
 
 def _check_mergeable(sources: list[Path], infos: list[dict], ref: dict) -> None:
-    """fps, robot type and observation / action specs must agree (before anything is written)."""
+    """fps, robot type (unset takes the others') and observation / action specs must agree (before anything is
+    written)."""
     for s, i in zip(sources[1:], infos[1:], strict=True):
         for attr in ("fps", "robot_type"):
-            if i.get(attr) != infos[0].get(attr):
-                raise DatasetMismatchError(f"{s}: {attr} {i.get(attr)!r}, {sources[0]} has {infos[0].get(attr)!r}")
+            a, b = i.get(attr), infos[0].get(attr)
+            if a != b and not (attr == "robot_type" and None in (a, b)):
+                raise DatasetMismatchError(f"{s}: {attr} {a!r}, {sources[0]} has {b!r}")
     base = {k: v for k, v in ref.items() if k not in schema.DAGGER_KEYS}
     for s, i in zip(sources, infos, strict=True):
         diffs = feature_mismatches(
@@ -203,32 +112,68 @@ def _check_mergeable(sources: list[Path], infos: list[dict], ref: dict) -> None:
             raise DatasetMismatchError(f"cannot merge {s}: " + "; ".join(diffs))
 
 
-def _stage_source(
-    src: Path, info: dict, has_dagger: bool, ref: dict, stage: Path, n: int, round_: int | None, mode: str | None
-) -> tuple[Path, pd.DataFrame]:
+@dataclass(frozen=True)
+class SourcePlan:
+    """How one source of a merge is taken: as it is (`mode` None) or backfilled ("dataset" / "rollout")."""
+
+    root: Path
+    mode: str | None
+    added: list[str]
+    episodes: int
+    frames: int
+    round: int | None
+
+    def describe(self) -> str:
+        what = (f"backfilled as {'imported demonstrations' if self.mode == 'dataset' else 'lerobot-rollout DAgger'} "
+                f"(mode {self.mode!r}; adds {', '.join(self.added)})" if self.mode else "a lerobot-dagger dataset")
+        rnd = f", every episode as round {self.round}" if self.round is not None else ""
+        return f"{self.root}: {self.episodes} episodes, {self.frames} frames: {what}{rnd}"
+
+
+def merge_plan(sources, *, rounds=None, backfill=None) -> list[SourcePlan]:
+    """What `aggregate` does with each source (nothing is written); raises its errors for mismatched sources."""
+    sources = [Path(s) for s in sources]
+    if not sources:
+        raise ValueError("a merge needs at least one source")
+    rounds = list(rounds) if rounds is not None else [None] * len(sources)
+    backfill = list(backfill) if backfill is not None else [None] * len(sources)
+    if len(rounds) != len(sources) or len(backfill) != len(sources):
+        raise ValueError("rounds / backfill must have one entry per source")
+    for s in sources:
+        if not (s / "meta/info.json").is_file():
+            raise FileNotFoundError(f"{s} is not a LeRobot dataset (no meta/info.json)")
+    infos = [json.loads((s / "meta/info.json").read_text()) for s in sources]
+    modes = [b or backfill_mode(i) for b, i in zip(backfill, infos, strict=True)]
+    for b in backfill:
+        if b is not None and b not in BACKFILL_MODES:
+            raise ValueError(f"backfill mode {b!r}; expected one of {BACKFILL_MODES} or None")
+    ref = next((i["features"] for i, m in zip(infos, modes, strict=True) if m is None), infos[0]["features"])
+    _check_mergeable(sources, infos, ref)
+    return [SourcePlan(s, m, [k for k in schema.DAGGER_KEYS if k not in i["features"]] if m else [],
+                       int(i["total_episodes"]), int(i["total_frames"]), r if r is not None else (0 if m else None))
+            for s, i, m, r in zip(sources, infos, modes, rounds, strict=True)]
+
+
+def _stage_source(plan: SourcePlan, info: dict, ref_info: dict, stage: Path, n: int) -> tuple[Path, pd.DataFrame]:
     """The folder to merge for one source (itself, or a backfilled copy in `stage`) and its episode table."""
-    mode = mode or (None if has_dagger else ("rollout" if schema.INTERVENTION in info["features"] else "demo"))
-    src_table = read_episode_table(src) if has_dagger and mode is None else None
+    src, mode, ref = plan.root, plan.mode, ref_info["features"]
+    src_table = read_episode_table(src) if mode is None else None
     names_differ = any(
         info["features"].get(k, {}).get("names") != v.get("names") for k, v in ref.items() if k in info["features"]
     )
+    robot_differs = info.get("robot_type") != ref_info.get("robot_type")
     root = src
-    if mode is not None or round_ is not None or names_differ:
+    if mode is not None or plan.round is not None or names_differ or robot_differs:
         root = stage / f"src{n}"
-        _backfill_dataset(
-            src,
-            root,
-            mode=mode,
-            dagger_round=(round_ if round_ is not None else (0 if mode else None)),
-            target_features=ref,
-        )
+        _backfill_dataset(src, root, mode=mode, dagger_round=plan.round, target_features=ref,
+                          robot_type=ref_info.get("robot_type") or info.get("robot_type"))
     t = src_table if src_table is not None else derive_episode_table(root)
-    if src_table is not None and round_ is not None:
-        t = t.assign(dagger_round=int(round_))
-    kind = {"demo": "demo", "rollout": "rollout", None: "dagger"}[mode]
+    if src_table is not None and plan.round is not None:
+        t = t.assign(dagger_round=int(plan.round))
+    kind = {"dataset": "dataset", "rollout": "rollout", None: "dagger"}[mode]
     t = t.assign(source=[f"{kind}:{repo_id_of(src)}/{int(e)}" for e in t["episode_index"]])
-    if mode == "demo":
-        t = t.assign(strategy="demo")
+    if mode == "dataset":
+        t = t.assign(strategy="imported")
     elif mode == "rollout":
         t = t.assign(strategy="lerobot_rollout_dagger")
     return root, t
@@ -248,9 +193,10 @@ def aggregate(
         sources: dataset roots, in order (episodes are renumbered consecutively). Sources are never modified.
         repo_id: repo id of the result (local; nothing is pushed).
         rounds: per source, a round to assign to all its episodes (None: keep; plain demos default to 0).
-        backfill: per source, how to fill missing DAgger columns: "demo" (default for a dataset without
-            `intervention`: expert-labelled, no interventions, `control_source=expert`), "rollout" (a dataset with
-            `intervention` only, as `lerobot-rollout --strategy.type=dagger` writes), or None (auto).
+        backfill: per source, how to fill missing DAgger columns (`adoption.backfill_columns`): "dataset"
+            (default for a dataset without `intervention`: imported demonstrations, `control_source=dataset`, no
+            interventions), "rollout" (a dataset with `intervention` only, as `lerobot-rollout
+            --strategy.type=dagger` writes), or None (auto).
     Feature dtypes / shapes, fps and robot type must agree (names are taken from the first DAgger source);
     otherwise `DatasetMismatchError` before anything is written. LeRobot 0.6.1's stale meta pointers are
     repaired (`lerobot_compat.dataset_fixes`), so `delete_episodes` / `split_dataset` work on the result.
@@ -267,21 +213,14 @@ def _aggregate(sources, out_root: Path, *, repo_id: str, rounds, backfill) -> Pa
 
     if out_root.exists():
         raise FileExistsError(f"{out_root} exists; aggregate writes a new dataset")
-    if not sources:
-        raise ValueError("aggregate() needs at least one source")
-    rounds = list(rounds) if rounds is not None else [None] * len(sources)
-    backfill = list(backfill) if backfill is not None else [None] * len(sources)
-    if len(rounds) != len(sources) or len(backfill) != len(sources):
-        raise ValueError("rounds / backfill must have one entry per source")
+    plans = merge_plan(sources, rounds=rounds, backfill=backfill)
     infos = [json.loads((s / "meta/info.json").read_text()) for s in sources]
-    has_dagger = [all(k in i["features"] for k in schema.DAGGER_KEYS) for i in infos]
-    ref = next((i["features"] for i, d in zip(infos, has_dagger, strict=True) if d), infos[0]["features"])
-    _check_mergeable(sources, infos, ref)
+    ref_info = next((i for i, p in zip(infos, plans, strict=True) if p.mode is None), infos[0])
+    ref_info = {**ref_info, "robot_type": ref_info.get("robot_type") or next(
+        (i.get("robot_type") for i in infos if i.get("robot_type")), None)}
     with tempfile.TemporaryDirectory(dir=out_root.parent, prefix=f".{out_root.name}.stage-") as stage:
-        staged = [
-            _stage_source(s, i, d, ref, Path(stage), n, rounds[n], backfill[n])
-            for n, (s, i, d) in enumerate(zip(sources, infos, has_dagger, strict=True))
-        ]
+        staged = [_stage_source(p, i, ref_info, Path(stage), n) for n, (p, i) in enumerate(zip(plans, infos,
+                                                                                             strict=True))]
         # LeRobot keys its metadata by repo_id; make them unique for the call.
         aggregate_datasets(
             [f"{repo_id_of(s)}_{n}" for n, s in enumerate(sources)],
@@ -351,6 +290,6 @@ def import_rollout_dataset(src: str | Path, out_root: str | Path, *, repo_id: st
     if schema.INTERVENTION not in info["features"]:
         raise ValueError(
             f"{src} has no 'intervention' feature; it is not a lerobot-rollout DAgger dataset "
-            "(use aggregate(..., backfill=['demo']) for plain demonstrations)"
+            "(use aggregate(..., backfill=['dataset']) for plain demonstrations)"
         )
     return aggregate([src], out_root, repo_id=repo_id, rounds=[dagger_round], backfill=["rollout"])

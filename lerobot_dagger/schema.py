@@ -44,6 +44,9 @@ EXECUTED_ACTION = "executed_action"
 GATE_SCORE = "gate_score"
 SEGMENT = "segment"
 DAGGER_ROUND = "dagger_round"
+#: LeRobot's per-frame end-of-episode flag of its sim datasets (True on an episode's last frame); the recorder fills
+#: it where a dataset has it.
+NEXT_DONE = "next.done"
 
 ACTION_DIM = 14
 #: Names of the 14 action / joint-state dimensions (left arm then right arm), as gym-aloha's.
@@ -65,6 +68,8 @@ class ControlSource(IntEnum):
     HUMAN = 2
     #: The expert acted because a β-mixing coin flip chose it (β-DAgger), not because it intervened.
     BETA_EXPERT = 3
+    #: Recorded by another tool (a stock LeRobot dataset the plugin adopted, `adoption`): who acted is not known.
+    DATASET = 4
 
 
 class Segment(IntEnum):
