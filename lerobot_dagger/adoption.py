@@ -71,15 +71,20 @@ STAGED_SUFFIX = ".adopt"
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def dataset_scene(info: dict, scene):
+def dataset_scene(info: dict, scene, tasks: list[str] = ()):
     """`scene` (a `config.SceneSettings`) with its observation settings taken from the dataset's `info`.
 
-    obs type: "state" when the dataset has `observation.environment_state` (its size must be the task's), else
+    task: the scene task whose instruction is one of the dataset's `tasks` strings, else `scene.task`; obs type:
+    "state" when the dataset has `observation.environment_state` (its size must be the task's), else
     "pixels_agent_pos" with the dataset's cameras and their (one) height and width; `effort` from
     `observation.effort`. Raises `DatasetMismatchError` naming every value the scenes cannot give.
     """
     feats = {k: v for k, v in info["features"].items() if k not in LEROBOT_DEFAULT_KEYS}
-    problems = []
+    named = sorted({t for t in envs.TASKS if envs.get_task(t).instruction in set(tasks)})
+    if len(named) == 1 and named[0] != scene.task:
+        logger.info("the dataset's task string is the instruction of scene task %r; recording %r", named[0], named[0])
+        scene = dataclasses.replace(scene, task=named[0])
+    problems = [] if len(named) < 2 else [f"episodes of several scene tasks {named}"]
     if int(info.get("fps", 0)) != SCENE_FPS:
         problems.append(f"fps {info.get('fps')!r} (the ALOHA scenes run at {SCENE_FPS} Hz)")
     if info.get("robot_type") not in ROBOT_TYPES:
@@ -265,11 +270,19 @@ def backfill(root: Path, *, mode: str | None, dagger_round: int | None, target_f
         table = table.select([k for k in hf_features if k in table.column_names])
         write(p, table.cast(hf_features.arrow_schema))
     for p in sorted((root / "meta/episodes").rglob("*.parquet")):
-        df = pd.read_parquet(p)
+        table = pq.read_table(p)
+        episodes = table["episode_index"].to_pylist()
         for k in recompute:
             for stat in next(iter(ep_stats.values()))[k]:
-                df[f"stats/{k}/{stat}"] = [np.asarray(ep_stats[int(e)][k][stat]).tolist() for e in df["episode_index"]]
-        write(p, pa.Table.from_pandas(df, preserve_index=False))
+                # typed as LeRobot writes them; an all-NaN column (expert_action of imported frames) stays NaN
+                values = pa.array([np.asarray(ep_stats[int(e)][k][stat]).tolist() for e in episodes],
+                                  type=pa.list_(pa.int64() if stat == "count" else pa.float64()))
+                name = f"stats/{k}/{stat}"
+                if name in table.column_names:
+                    table = table.set_column(table.schema.get_field_index(name), name, values)
+                else:
+                    table = table.append_column(name, values)
+        write(p, table)
     stats = load_stats(root) or {}
     stats.update(aggregate_stats([{k: s[k] for k in recompute} for s in ep_stats.values()]) if ep_stats else {})
     return info, stats, new_keys

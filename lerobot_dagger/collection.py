@@ -16,13 +16,16 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lerobot_dagger.adoption import adopt, dataset_scene, recording_features, uses_videos
 from lerobot_dagger.checkpoints import check_policy_features, checkpoint_hash, resolve_checkpoint
 from lerobot_dagger.config import CollectionSettings, CostSettings, SceneSettings
+from lerobot_dagger.dataset_lock import DatasetLock
 from lerobot_dagger.errors import ConfigError, Interrupted
 from lerobot_dagger.gating.bundle import GateBundle, bundle_hash
 from lerobot_dagger.gating.frames import read_frames
-from lerobot_dagger.provenance import INFO, INFO_BACKUP, EpisodeMeta, read_episode_table
+from lerobot_dagger.provenance import INFO, INFO_BACKUP, EpisodeMeta, lerobot_tasks, read_episode_table, read_info
 from lerobot_dagger.recorder import DaggerRecorder
+from lerobot_dagger.recovery import recover
 from lerobot_dagger.rollout import RolloutSpec, iter_episodes, label_from_state
 from lerobot_dagger.schema import EXPERT_LABELED, GATE_SCORE
 from lerobot_dagger.state_queries import load_states, save_states
@@ -55,15 +58,46 @@ def round_counts(table, round_index: int) -> dict:
     }
 
 
+def _exists(dataset_root: Path) -> bool:
+    return (dataset_root / INFO).exists() or (dataset_root / INFO_BACKUP).exists()
+
+
+def scene_for_dataset(dataset_root: Path, scene: SceneSettings) -> SceneSettings:
+    """The scene that records into `dataset_root`: `scene` for a new dataset; for an existing one (the plugin's or
+    any LeRobot dataset) `scene` with the dataset's observation settings (`adoption.dataset_scene`: obs type,
+    cameras and their size, effort), logged where they differ. Raises `DatasetMismatchError` naming what the scenes
+    cannot give (fps, robot type, state size, cameras), before anything is written."""
+    dataset_root = Path(dataset_root)
+    if not _exists(dataset_root):
+        return scene
+    derived = dataset_scene(read_info(dataset_root), scene, tasks=lerobot_tasks(dataset_root))
+    changed = {f: getattr(derived, f) for f in ("obs_type", "cameras", "observation_height", "observation_width",
+                                                  "effort") if getattr(derived, f) != getattr(scene, f)}
+    if changed:
+        logger.info("%s: the scene's observations follow the dataset: %s", dataset_root,
+                    ", ".join(f"scene.{k}={v}" for k, v in changed.items()))
+    return derived
+
+
 def open_recorder(dataset_root: Path, scene: SceneSettings, collection: CollectionSettings, repo_id: str):
-    """(recorder, seeds of each round already recorded) for a new or an existing dataset."""
-    features = scene.features(collection.use_videos)
-    if (dataset_root / INFO).exists() or (dataset_root / INFO_BACKUP).exists():
-        recorder = DaggerRecorder.open(dataset_root, features=features, fps=FPS, robot_type=ROBOT_TYPE,
-                                       task=scene.instruction)  # rolls back an interrupted write first
+    """(recorder, episode table or None) for a new or an existing dataset.
+
+    An existing dataset the plugin did not write gets its DAgger columns first (`adoption.adopt`, in place, its
+    values unchanged); new episodes are recorded with its own feature specs (`adoption.recording_features`).
+    """
+    if _exists(dataset_root):
+        with DatasetLock(dataset_root):
+            recover(dataset_root)  # an interrupted write (or backfill) is finished or rolled back first
+            report = adopt(dataset_root)
+            if report is not None:
+                logger.warning("%s: %s", dataset_root, report.summary())
+            info = read_info(dataset_root)
+            features = recording_features(info, scene, uses_videos(info))
+            recorder = DaggerRecorder.open(dataset_root, features=features, fps=FPS,
+                                           robot_type=info.get("robot_type"), task=scene.instruction)
         return recorder, read_episode_table(dataset_root)
-    recorder = DaggerRecorder.create(dataset_root, repo_id=repo_id, fps=FPS, features=features, robot_type=ROBOT_TYPE,
-                                     task=scene.instruction, use_videos=collection.use_videos)
+    recorder = DaggerRecorder.create(dataset_root, repo_id=repo_id, fps=FPS, features=scene.features(
+        collection.use_videos), robot_type=ROBOT_TYPE, task=scene.instruction, use_videos=collection.use_videos)
     return recorder, None
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from lerobot.configs.policies import PreTrainedConfig
 
-from lerobot_dagger.collection import collect_round, collection_seed
+from lerobot_dagger.collection import collect_round, collection_seed, scene_for_dataset
 from lerobot_dagger.config import (
     CollectionSettings,
     CostSettings,
@@ -154,10 +154,11 @@ def record_demos(cfg: RecordDemosConfig) -> dict:
     if cfg.round < 0:
         raise ConfigError(f"round={cfg.round!r} is invalid; expected an integer >= 0")
     _validate_collection(cfg.scene, cfg.collection, cfg.demos, cfg.cost)
+    scene = scene_for_dataset(cfg.root, cfg.scene)
     seeds = [collection_seed(cfg.seed, cfg.round, i) for i in range(cfg.episodes)]
     with DatasetLock(cfg.root), _live_view(cfg.root, cfg.collection) as live:
         return collect_round(
-            Path(cfg.root), scene=cfg.scene, collection=cfg.collection, strategy=cfg.demos, round_index=cfg.round,
+            Path(cfg.root), scene=scene, collection=cfg.collection, strategy=cfg.demos, round_index=cfg.round,
             seeds=seeds, checkpoint=None, repo_id=f"local/{Path(cfg.root).name}", live=live, cost=cfg.cost,
         )
 
@@ -175,6 +176,7 @@ def collect(cfg: CollectConfig) -> dict:
         raise ConfigError(f"strategy {cfg.strategy.type!r} needs --gate=<the gate folder fit for the checkpoint, "
                           f"e.g. RUN/train/round_XX/gate>")
     _validate_collection(cfg.scene, cfg.collection, cfg.strategy, cfg.cost)
+    scene = scene_for_dataset(root, cfg.scene)
     with DatasetLock(root), _live_view(cfg.root, cfg.collection) as live:
         recover(root)  # an interrupted write is rolled back before the table below is read
         table = read_episode_table(root)
@@ -182,7 +184,7 @@ def collect(cfg: CollectConfig) -> dict:
         seeds = [collection_seed(cfg.seed, round_index, i) for i in range(cfg.episodes)]
         counts = collect_round(
             Path(cfg.root),
-            scene=cfg.scene,
+            scene=scene,
             collection=cfg.collection,
             strategy=cfg.strategy,
             round_index=round_index,
@@ -239,20 +241,21 @@ def teleop(cfg: TeleopConfig) -> dict:
     if cfg.checkpoint is None:
         raise ConfigError("--checkpoint=<pretrained_model or run folder> is required: the policy to correct")
     _validate_collection(cfg.scene, cfg.collection, cfg.teleop, cfg.cost)
-    check_policy_features(cfg.checkpoint, cfg.scene.features(cfg.collection.use_videos),
-                          where=f"task={cfg.scene.task}, obs_type={cfg.scene.obs_type}")
-    device = make_device(cfg.teleop)
     root = Path(cfg.root)
+    scene = scene_for_dataset(root, cfg.scene)
+    check_policy_features(cfg.checkpoint, scene.features(cfg.collection.use_videos),
+                          where=f"task={scene.task}, obs_type={scene.obs_type}")
+    device = make_device(cfg.teleop)
     try:
         with DatasetLock(root), _live_view(cfg.root, cfg.collection) as live:
-            recorder, table = open_recorder(root, cfg.scene, cfg.collection, f"local/{root.name}")
+            recorder, table = open_recorder(root, scene, cfg.collection, f"local/{root.name}")
             if cfg.round is not None:
                 round_index = cfg.round
             else:
                 round_index = int(table["dagger_round"].max()) + 1 if table is not None and len(table) else 1
             seeds = [collection_seed(cfg.seed, round_index, i) for i in range(cfg.episodes)]
             with recorder:
-                report = run_teleop(recorder, checkpoint=cfg.checkpoint, scene=cfg.scene, collection=cfg.collection,
+                report = run_teleop(recorder, checkpoint=cfg.checkpoint, scene=scene, collection=cfg.collection,
                                     teleop=cfg.teleop, seeds=seeds, round_index=round_index, device=device,
                                     cost=cfg.cost, live=live)
     finally:

@@ -22,7 +22,7 @@ class EpisodeBuffer:
     def __init__(self, validator: FrameValidator, capacity: int = 256):
         self._v = validator
         feats = validator.features
-        self.required = [k for k in feats if k != schema.DAGGER_ROUND]
+        self.required = [k for k in feats if k not in schema.SAVE_FILLED]
         self._n_required = len(self.required)
         self.image_keys = [k for k in self.required if feats[k]["dtype"] in ("image", "video")]
         self._spec = {}  # key -> (shape, allowed dtype kinds)

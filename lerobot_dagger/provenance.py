@@ -297,6 +297,12 @@ def lerobot_episodes(root: Path) -> pd.DataFrame:
     return df.sort_values("episode_index").reset_index(drop=True)
 
 
+def lerobot_tasks(root: Path) -> list[str]:
+    """The task strings of LeRobot's `meta/tasks.parquet` (its index), empty when there is none."""
+    path = Path(root) / "meta/tasks.parquet"
+    return [str(t) for t in pd.read_parquet(path).index] if path.exists() else []
+
+
 def derive_episode_table(root: str | Path, *, source: str = "derived", dagger_round: int | None = None) -> pd.DataFrame:
     """Build the episode table from the per-frame columns (for datasets without a sidecar).
 

@@ -308,6 +308,8 @@ class DaggerRecorder:
             self._buf.restore(*taken)  # keep the episode: the caller may fix the meta and retry
             raise
         cols[schema.DAGGER_ROUND] = np.full((n, 1), int(meta.round), dtype=np.int64)
+        if schema.NEXT_DONE in self.features:  # LeRobot's sim datasets carry it: True on the last frame
+            cols[schema.NEXT_DONE] = (np.arange(n) == n - 1).reshape(n, 1)
         task_list = [tasks.get(i, self.task) for i in range(n)] if tasks else None
         ep = self._next_episode
         self._next_episode += 1

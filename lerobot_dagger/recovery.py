@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_dagger.adoption import finish_adoption
 from lerobot_dagger.dataset_lock import DatasetLock
 from lerobot_dagger.integrity import DatasetCorruptError, IntegrityReport, episode_files, verify
 from lerobot_dagger.provenance import INFO, atomic_write_bytes, atomic_write_parquet, read_sidecar_rows, write_sidecar
@@ -29,17 +30,19 @@ def recover(root: str | Path) -> dict:
     """Roll a dataset back to its last committed episode; idempotent; returns a report of what it did.
 
     The report: `removed` (files deleted, relative to root), `rolled_back_episodes` (uncommitted episode indices
-    whose meta rows were readable), `rebuilt_info`. Raises `DatasetCorruptError` (nothing changed) when a committed
-    episode is corrupt: only `repair --drop-corrupt` may drop committed data.
+    whose meta rows were readable), `rebuilt_info`, `adoption_finished` (the staged files of an interrupted
+    in-place backfill it completed or deleted, `adoption.finish_adoption`). Raises `DatasetCorruptError`
+    (nothing changed) when a committed episode is corrupt: only `repair --drop-corrupt` may drop committed data.
     """
     root = Path(root)
+    finished = finish_adoption(root)  # an in-place backfill that a crash interrupted (`adoption`)
     rep = verify(root)
     if rep.corrupt:
         raise DatasetCorruptError(
             f"{rep.summary()}\nrefusing to write; run `lerobot-dagger repair {root} --drop-corrupt` to drop the "
             "corrupt episodes (it lists them first with `lerobot-dagger verify`)"
         )
-    return _apply_lossless(root, rep)
+    return _apply_lossless(root, rep) | {"adoption_finished": finished}
 
 
 def repair(root: str | Path, *, drop_corrupt: bool = False) -> dict:
@@ -48,6 +51,7 @@ def repair(root: str | Path, *, drop_corrupt: bool = False) -> dict:
     `DatasetCorruptError` listing them and is left unchanged."""
     root = Path(root)
     with DatasetLock(root, command=f"lerobot-dagger repair {root}"):
+        finish_adoption(root)
         rep = verify(root)
         dropped = []
         if rep.corrupt:

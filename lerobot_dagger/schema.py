@@ -47,6 +47,8 @@ DAGGER_ROUND = "dagger_round"
 #: LeRobot's per-frame end-of-episode flag of its sim datasets (True on an episode's last frame); the recorder fills
 #: it where a dataset has it.
 NEXT_DONE = "next.done"
+#: Per-frame columns the recorder fills per episode at `save_episode` (a frame may leave them out).
+SAVE_FILLED = (DAGGER_ROUND, NEXT_DONE)
 
 ACTION_DIM = 14
 #: Names of the 14 action / joint-state dimensions (left arm then right arm), as gym-aloha's.

@@ -69,7 +69,7 @@ class FrameValidator:
 
     def __init__(self, features: dict[str, dict]):
         self.features = {k: v for k, v in features.items() if k not in LEROBOT_DEFAULT_KEYS}
-        self.required = set(self.features) - {schema.DAGGER_ROUND}
+        self.required = set(self.features) - set(schema.SAVE_FILLED)
 
     def __call__(self, frame: dict) -> dict:
         keys = set(frame) - {"task"}
