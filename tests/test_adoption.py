@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from fixtures import tiny_act
 
 from lerobot_dagger import adoption, schema
 from lerobot_dagger.commands import CollectConfig, RecordDemosConfig, collect, record_demos
@@ -23,7 +24,6 @@ from lerobot_dagger.integrity import verify
 from lerobot_dagger.provenance import read_episode_table
 from lerobot_dagger.recovery import recover
 from lerobot_dagger.strategies import HGDAggerConfig
-from fixtures import tiny_act
 
 BIN = Path(sys.executable).parent
 MOTORS = {"motors": schema.MOTOR_NAMES}
