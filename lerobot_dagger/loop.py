@@ -1,7 +1,8 @@
 """The DAgger loop: rounds of collect → aggregate → retrain (LeRobot's trainer) → evaluate, with resume.
 
-Round 0 records `initial_demos` expert demonstrations; rounds 1..K roll out the current policy under the
-strategy (`bc` records more demonstrations instead: the baseline at an equal label budget). All rounds go into
+Round 0 records `initial_demos` expert demonstrations (or takes the episodes of `initial_dataset`, any LeRobot
+dataset); rounds 1..K roll out the current policy under the strategy (`bc` records more demonstrations instead: the
+baseline at an equal label budget). All rounds go into
 one LeRobotDataset (`output_dir/dataset`, round index per episode); each round trains on rounds 0..r, fine-tuned
 from round r-1's checkpoint or from scratch, or trains a residual head on a frozen round-0 base
 (`--train.mode`, `_round_training`), and is evaluated on held-out seeds (the same seeds every round).
@@ -38,7 +39,8 @@ import lerobot.policies  # noqa: F401  (registers the `act`, `diffusion`, ... po
 from lerobot.configs.policies import PreTrainedConfig
 
 import lerobot_dagger.policies  # noqa: F401  (registers `act_residual` / `diffusion_residual`)
-from lerobot_dagger.collection import MAX_EPISODES_PER_ROUND, collect_round, collection_seed
+from lerobot_dagger.adoption import adopt
+from lerobot_dagger.collection import MAX_EPISODES_PER_ROUND, collect_round, collection_seed, scene_for_dataset
 from lerobot_dagger.config import (
     CollectionSettings,
     CostSettings,
@@ -48,12 +50,13 @@ from lerobot_dagger.config import (
     default_policy,
 )
 from lerobot_dagger.dataset_lock import DatasetLock
+from lerobot_dagger.dataset_tools import copy_dataset
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.evaluate import evaluate
 from lerobot_dagger.gate_training import fit_round_gate, gate_metrics
 from lerobot_dagger.gating.bundle import GateBundle
 from lerobot_dagger.plots import plot_runs
-from lerobot_dagger.provenance import atomic_write_bytes
+from lerobot_dagger.provenance import INFO, atomic_write_bytes
 from lerobot_dagger.recovery import recover
 from lerobot_dagger.rerun_logging import LiveView
 from lerobot_dagger.strategies import BCConfig, DAggerConfig, GatedConfig, StrategyConfig
@@ -74,6 +77,10 @@ class RunConfig:
     strategy: StrategyConfig = field(default_factory=DAggerConfig)
     # Expert demonstrations of round 0.
     initial_demos: int = 10
+    # Round 0 from an existing LeRobot dataset instead of `initial_demos` new demonstrations (one recorded by stock
+    # LeRobot tools or by the plugin): copied into `output_dir/dataset` (the source is not changed), its episodes
+    # backfilled as imported (`adoption`), the scene's observations taken from its features.
+    initial_dataset: Path | None = None
     # How the round-0 demonstrations are executed (shared by every strategy), e.g.
     # `--demos.execution_noise_std=0.02` for DART disturbances with clean labels; plain demonstrations by default.
     demos: BCConfig = field(default_factory=BCConfig)
@@ -102,6 +109,9 @@ class RunConfig:
             value = getattr(self, name)
             if not 1 <= value <= MAX_EPISODES_PER_ROUND:
                 raise ConfigError(f"{name}={value!r} is invalid; expected an integer in [1, {MAX_EPISODES_PER_ROUND}]")
+        if self.initial_dataset is not None and not (Path(self.initial_dataset) / INFO).is_file():
+            raise ConfigError(f"initial_dataset={str(self.initial_dataset)!r} is invalid; expected a LeRobot dataset "
+                              "folder (holding meta/info.json)")
         if self.rounds < 0:
             raise ConfigError(f"rounds={self.rounds!r} is invalid; expected an integer >= 0")
         if self.seed < 0:
@@ -207,7 +217,7 @@ def _run_round(cfg: RunConfig, out: Path, r: int, checkpoint: str | None, gate: 
     """Collect, train and evaluate round `r` (and fit a gated strategy's next gate); returns (the round's metrics
     without labels so far, checkpoint, gate folder or None). `base`: round 0's checkpoint (residual rounds)."""
     strategy = cfg.demos if r == 0 else cfg.strategy
-    n = cfg.initial_demos if r == 0 else cfg.episodes_per_round
+    n = (0 if cfg.initial_dataset is not None else cfg.initial_demos) if r == 0 else cfg.episodes_per_round
     gated = isinstance(cfg.strategy, GatedConfig)
     t_collect = time.perf_counter()
     counts = collect_round(
@@ -257,6 +267,8 @@ def _fit_gate(cfg: RunConfig, out: Path, r: int, checkpoint: str, previous_gate:
 def run(cfg: RunConfig) -> Path:
     """Run (or resume) the loop; returns `output_dir`. See the module docstring for the layout."""
     cfg.validate()
+    if cfg.initial_dataset is not None:
+        cfg.scene = scene_for_dataset(cfg.initial_dataset, cfg.scene)
     out = Path(cfg.output_dir)
     if out.exists() and any(out.iterdir()) and not cfg.resume:
         raise FileExistsError(f"{out} exists; pass --resume=true to continue it or choose another --output_dir")
@@ -273,8 +285,22 @@ def run(cfg: RunConfig) -> Path:
     with DatasetLock(out / "dataset", command=f"lerobot-dagger run --output_dir={out}"):
         if (out / "dataset").exists():
             recover(out / "dataset")  # a kill inside a round's collection: back to its last committed episode
+        elif cfg.initial_dataset is not None:
+            _import_initial_dataset(Path(cfg.initial_dataset), out / "dataset")
         save_config(cfg, out / "config.json")
         return _run_rounds(cfg, out)
+
+
+def _import_initial_dataset(src: Path, dataset: Path) -> None:
+    """Copy `src` to `dataset` and backfill its DAgger columns there; the copy appears only when complete."""
+    staging = dataset.with_name(f".{dataset.name}.import")
+    if staging.exists():  # a kill during an earlier import
+        shutil.rmtree(staging)
+    copy_dataset(src, staging)
+    report = adopt(staging)
+    if report is not None:
+        logger.info("round 0 from %s: %s", src, report.summary())
+    staging.rename(dataset)
 
 
 def _run_rounds(cfg: RunConfig, out: Path) -> Path:

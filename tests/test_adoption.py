@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from fixtures import tiny_act
+from fixtures import tiny_act, tiny_run_config
 
 from lerobot_dagger import adoption, schema
 from lerobot_dagger.commands import CollectConfig, RecordDemosConfig, collect, record_demos
@@ -200,3 +200,17 @@ def test_a_hub_style_camera_dataset_takes_a_round_and_stock_lerobot_trains_on_it
     )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "End of training" in out.stdout + out.stderr
+
+
+def test_the_loop_starts_from_a_stock_dataset_and_leaves_it_unchanged(tmp_path):
+    from lerobot_dagger.loop import read_progress, run
+
+    src = stock_dataset(tmp_path / "stock", n_eps=2, length=12)
+    digest = tree_hash(src)
+    out = run(tiny_run_config(tmp_path / "run", initial_dataset=src, episodes_per_round=1, eval_episodes=1))
+    assert tree_hash(src) == digest
+    table = read_episode_table(out / "dataset")
+    assert table["dagger_round"].tolist() == [0, 0, 1]
+    assert table["strategy"].tolist()[:2] == ["imported", "imported"]
+    assert read_progress(out)["completed_rounds"] == [0, 1]
+    assert verify(out / "dataset").ok
