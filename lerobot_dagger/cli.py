@@ -42,6 +42,14 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "lerobot_dagger.dataset_view:main",
         "Show a dataset episode / round in rerun (interventions, gate, overlays)",
     ),
+    "merge": (
+        "lerobot_dagger.dataset_tools:merge_main",
+        "Merge LeRobot datasets (plain demo sets backfilled as imported) into a new one",
+    ),
+    "import": (
+        "lerobot_dagger.dataset_tools:import_main",
+        "Convert a lerobot-rollout DAgger dataset (intervention frames = corrections) into a new one",
+    ),
     "verify": (
         "lerobot_dagger.integrity:main",
         "Check a dataset's files, counts and indices (exit 0 consistent, 3 repairable, 4 corrupt)",

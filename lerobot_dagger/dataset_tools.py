@@ -293,3 +293,74 @@ def import_rollout_dataset(src: str | Path, out_root: str | Path, *, repo_id: st
             "(use aggregate(..., backfill=['dataset']) for plain demonstrations)"
         )
     return aggregate([src], out_root, repo_id=repo_id, rounds=[dagger_round], backfill=["rollout"])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Commands
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _report_written(out: Path) -> None:
+    table = read_episode_table(out)
+    rounds = ", ".join(f"round {r}: {n}" for r, n in table.groupby("dagger_round").size().items())
+    print(f"wrote {out}: {len(table)} episodes, {int(table['length'].sum())} frames ({rounds})")
+
+
+def merge_main(argv: list[str] | None = None) -> int:
+    """`lerobot-dagger merge A B ... --out C`: one new dataset from plain LeRobot datasets and plugin datasets."""
+    import argparse
+    import sys
+
+    from lerobot_dagger.errors import ConfigError
+
+    ap = argparse.ArgumentParser(
+        prog="lerobot-dagger merge",
+        description="Merge LeRobot datasets into a new one (the sources are not changed): plugin datasets as they "
+        "are; plain ones (stock LeRobot demo sets) backfilled as imported demonstrations (control_source=dataset, no "
+        "label of the plugin's expert claimed, round 0 unless --rounds); datasets with only LeRobot's intervention "
+        "column as lerobot-rollout DAgger rounds. Prints what it does with each source before writing.",
+    )
+    ap.add_argument("sources", nargs="+", type=Path, help="dataset folders, in order (episodes are renumbered)")
+    ap.add_argument("--out", type=Path, required=True, help="the new dataset's folder (must not exist)")
+    ap.add_argument("--repo-id", default=None, help="repo id of the result (default: local/<out folder name>)")
+    ap.add_argument("--rounds", type=int, nargs="+", default=None,
+                    help="one round index per source for all its episodes (default: kept; plain sets 0)")
+    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        plans = merge_plan(args.sources, rounds=args.rounds)
+        for plan in plans:
+            print(plan.describe())
+        aggregate(args.sources, args.out, repo_id=args.repo_id or f"local/{args.out.name}", rounds=args.rounds)
+    except ValueError as e:
+        raise ConfigError(str(e)) from e
+    _report_written(args.out)
+    return 0
+
+
+def import_main(argv: list[str] | None = None) -> int:
+    """`lerobot-dagger import SRC --out C --round R`: a `lerobot-rollout` DAgger dataset as a plugin dataset."""
+    import argparse
+    import sys
+
+    from lerobot_dagger.errors import ConfigError
+
+    ap = argparse.ArgumentParser(
+        prog="lerobot-dagger import",
+        description="Convert a dataset recorded by `lerobot-rollout --strategy.type=dagger` (per-frame intervention "
+        "only) into a new lerobot-dagger dataset: intervention frames become human corrections (labels), the others "
+        "policy steps. The source is not changed.",
+    )
+    ap.add_argument("source", type=Path, help="the lerobot-rollout dataset folder")
+    ap.add_argument("--out", type=Path, required=True, help="the new dataset's folder (must not exist)")
+    ap.add_argument("--round", type=int, default=1, help="round index of every imported episode (default: 1)")
+    ap.add_argument("--repo-id", default=None, help="repo id of the result (default: local/<out folder name>)")
+    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.round < 0:
+        raise ConfigError(f"--round={args.round} is invalid; expected an integer >= 0")
+    try:
+        import_rollout_dataset(args.source, args.out, repo_id=args.repo_id or f"local/{args.out.name}",
+                               dagger_round=args.round)
+    except ValueError as e:
+        raise ConfigError(str(e)) from e
+    _report_written(args.out)
+    return 0

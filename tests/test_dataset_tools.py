@@ -160,3 +160,51 @@ def test_delete_episodes_carries_the_episode_table(datasets, frames, tmp_path):
             rec.add_frame(fr)
         rec.save_episode(EpisodeMeta(round=3))
     assert read_episode_table(out)["dagger_round"].tolist() == [1, 2, 3]
+
+
+def _frames(root: Path):
+    from fixtures import data_frames
+
+    return data_frames(root).sort_values("index").reset_index(drop=True)
+
+
+def test_merge_command_reports_what_it_backfills_and_keeps_every_value(datasets, capsys):
+    from lerobot_dagger.cli import main
+
+    out = datasets["base"] / "merged_cli"
+    assert main(["merge", str(datasets["demo"]), str(datasets["dagger"]), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert f"{datasets['demo']}: 2 episodes, 40 frames: backfilled as imported demonstrations" in printed
+    assert f"{datasets['dagger']}: 3 episodes, 90 frames: a lerobot-dagger dataset" in printed
+    assert f"wrote {out}: 5 episodes, 130 frames (round 0: 2, round 1: 2, round 2: 1)" in printed
+    merged, demo, dagger = _frames(out), _frames(datasets["demo"]), _frames(datasets["dagger"])
+    for key in ("observation.state", "observation.environment_state", "action"):  # a round trip of every value
+        np.testing.assert_array_equal(np.stack(merged[key][:40]), np.stack(demo[key]))
+        np.testing.assert_array_equal(np.stack(merged[key][40:]), np.stack(dagger[key]))
+    np.testing.assert_array_equal(np.stack(merged["expert_action"][40:]), np.stack(dagger["expert_action"]))
+
+
+def test_merge_command_refuses_bad_input_in_one_line(datasets, tmp_path, capsys):
+    from lerobot_dagger.cli import main
+
+    assert main(["merge", str(datasets["demo"]), str(tmp_path / "nothing"), "--out", str(tmp_path / "m")]) == 2
+    assert "nothing is not a LeRobot dataset" in capsys.readouterr().err
+    assert main(["merge", str(datasets["demo"]), "--rounds", "0", "1", "--out", str(tmp_path / "m")]) == 2
+    assert "one entry per source" in capsys.readouterr().err
+    assert not (tmp_path / "m").exists()
+
+
+def test_import_command_round_trip(datasets, capsys):
+    from lerobot_dagger.cli import main
+
+    out = datasets["base"] / "imported_cli"
+    assert main(["import", str(datasets["roll"]), "--out", str(out), "--round", "2"]) == 0
+    assert f"wrote {out}: 1 episodes, 20 frames (round 2: 1)" in capsys.readouterr().out
+    src, imp = _frames(datasets["roll"]), _frames(out)
+    np.testing.assert_array_equal(np.stack(imp["action"]), np.stack(src["action"]))
+    iv = src["intervention"].to_numpy(bool)
+    assert (imp["control_source"].to_numpy()[iv] == int(schema.ControlSource.HUMAN)).all()
+    assert (imp["control_source"].to_numpy()[~iv] == int(schema.ControlSource.POLICY)).all()
+    np.testing.assert_array_equal(np.stack(imp["expert_action"][iv]), np.stack(src["action"][iv]))
+    assert main(["import", str(datasets["demo"]), "--out", str(datasets["base"] / "never")]) == 2
+    assert "no 'intervention' feature" in capsys.readouterr().err
