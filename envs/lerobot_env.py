@@ -1,11 +1,18 @@
 """LeRobot `EnvConfig` for these scenes, so LeRobot's own tools (`lerobot-eval`, `lerobot-train`'s sim eval) run them.
 
-    lerobot-eval --env.type=aloha_dagger --env.task=TransferCube-v0 --env.discover_packages_path=lerobot_dagger.envs ...
+    lerobot-eval --policy.path=CKPT --env.type=aloha_dagger --env.task=TransferCube-v0 \
+        --env.discover_packages_path=lerobot_dagger.envs ...
+
+Unset, `--env.obs_type` (and the cameras and their size) follows the input features of the policy named by
+`--policy.path` (LeRobot's parser gives every config that argument): "state" for a policy that reads
+`observation.environment_state`, else "pixels_agent_pos" with its cameras.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
@@ -24,9 +31,12 @@ class AlohaDaggerEnvConfig(EnvConfig):
     task: str | None = TASKS["transfer_cube"].lerobot_task
     fps: int = 50
     episode_length: int = EPISODE_LENGTH
-    # 'state' | 'pixels' | 'pixels_agent_pos' (see lerobot_dagger.envs.aloha.env.AlohaEnv)
-    obs_type: str = "pixels_agent_pos"
+    # 'state' | 'pixels' | 'pixels_agent_pos' (see lerobot_dagger.envs.aloha.env.AlohaEnv); unset: what the policy
+    # of `--policy.path` reads (an error names this option when there is no such policy to read).
+    obs_type: str | None = None
+    # Cameras of the pixel observations (unset obs_type: the policy's).
     cameras: list[str] = field(default_factory=lambda: ["top"])
+    # Image height / width of the pixel observations, px (unset obs_type: the policy's).
     observation_height: int = 480
     observation_width: int = 640
     render_mode: str = "rgb_array"
@@ -37,6 +47,8 @@ class AlohaDaggerEnvConfig(EnvConfig):
 
     def __post_init__(self):
         spec = task_for_lerobot(self.task)
+        if self.obs_type is None:
+            self._observe_as_the_policy()
         image = PolicyFeature(type=FeatureType.VISUAL, shape=(self.observation_height, self.observation_width, 3))
         self.features_map = {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE}
         if self.obs_type == "state":
@@ -53,6 +65,30 @@ class AlohaDaggerEnvConfig(EnvConfig):
                 self.features_map[f"pixels/{cam}"] = f"{OBS_IMAGES}.{cam}"
         else:
             raise ValueError(f"Unknown obs_type {self.obs_type!r}; expected 'state', 'pixels' or 'pixels_agent_pos'")
+
+    def _observe_as_the_policy(self) -> None:
+        """Set obs_type, cameras and image size from the input features of the `--policy.path` checkpoint."""
+        from lerobot.configs import parser
+
+        path = parser.get_path_arg("policy")
+        config = Path(path) / "config.json" if path else None
+        if config is None or not config.is_file():
+            raise ValueError(
+                "--env.obs_type is needed: 'state' for a policy that reads observation.environment_state, "
+                "'pixels_agent_pos' for one that reads cameras (it follows the policy of --policy.path when that is "
+                f"a local checkpoint folder; got {path!r})"
+            )
+        inputs = json.loads(config.read_text()).get("input_features") or {}
+        cams = {k.removeprefix(f"{OBS_IMAGES}."): v["shape"] for k, v in inputs.items() if k.startswith(OBS_IMAGES)}
+        if OBS_ENV_STATE in inputs:
+            self.obs_type = "state"
+        elif cams:
+            (_, h, w), *_ = cams.values()  # policies' image features are (C, H, W)
+            self.obs_type, self.cameras = "pixels_agent_pos", list(cams)
+            self.observation_height, self.observation_width = int(h), int(w)
+        else:
+            raise ValueError(f"--env.obs_type is needed: the policy at {path} reads neither "
+                             f"{OBS_ENV_STATE} nor cameras (input features {sorted(inputs)})")
 
     @property
     def package_name(self) -> str:

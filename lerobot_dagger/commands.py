@@ -35,6 +35,7 @@ from lerobot_dagger.dataset_lock import DatasetLock
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.evaluate import evaluate
 from lerobot_dagger.loop import RunConfig, read_progress, run
+from lerobot_dagger.plots import RUN_FIGURE
 from lerobot_dagger.provenance import INFO, INFO_BACKUP, read_episode_table
 from lerobot_dagger.recovery import recover
 from lerobot_dagger.rerun_logging import LiveView
@@ -70,7 +71,7 @@ def run_main() -> int:
         last = progress["checkpoints"][str(max(progress["completed_rounds"]))]
         print(f"dataset:     {out / 'dataset'}")
         print(f"metrics:     {out / 'metrics.jsonl'}")
-        print(f"plot:        {out / 'success_vs_labels.png'}")
+        print(f"plot:        {out / RUN_FIGURE}")
         print(f"checkpoints: {out / 'train'} (last: {last})")
         for line in (out / "metrics.jsonl").read_text().splitlines():
             m = json.loads(line)

@@ -55,7 +55,7 @@ from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.evaluate import evaluate
 from lerobot_dagger.gate_training import fit_round_gate, gate_metrics
 from lerobot_dagger.gating.bundle import GateBundle
-from lerobot_dagger.plots import plot_runs
+from lerobot_dagger.plots import RUN_FIGURE, plot_runs
 from lerobot_dagger.provenance import INFO, atomic_write_bytes
 from lerobot_dagger.recovery import recover
 from lerobot_dagger.rerun_logging import LiveView
@@ -331,7 +331,7 @@ def _run_rounds(cfg: RunConfig, out: Path) -> Path:
         if gate is not None:
             gates[str(r)] = gate
         _write_progress(out, progress)
-        plot_runs([metrics_path], out / "success_vs_labels.png")
+        plot_runs([metrics_path], out / RUN_FIGURE)
         logger.info("round %d: success %.2f [%.2f, %.2f], %d cumulative labels", r, row["success_rate"],
                     row["success_ci_low"], row["success_ci_high"], cumulative_labels)
     if live is not None:

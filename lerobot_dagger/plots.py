@@ -14,7 +14,8 @@ The figure (PNG, 5 panels side by side):
    gate gave the expert is written above each bar.
 
 `plot_runs(metrics_paths, out_png)` is the library call (the loop calls it after each round);
-`lerobot-dagger plot RUN_DIR [RUN_DIR ...] [--out plot.png]` reads `RUN_DIR/metrics.jsonl` for each.
+`lerobot-dagger plot RUN_DIR` redraws the run's own `RUN_DIR/success_vs_labels.png`; `lerobot-dagger plot RUN_DIR
+RUN_DIR ... --out plot.png` draws several runs on one figure. A panel with nothing to show says so.
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ from typing import Any
 from lerobot_dagger.errors import MetricsError
 
 METRICS_FILE = "metrics.jsonl"
+#: A run's figure, in its folder: the loop redraws it after every round, `plot RUN_DIR` redraws the same file.
+RUN_FIGURE = "success_vs_labels.png"
 REQUIRED = ("strategy", "round", "success_rate", "cumulative_expert_labels")
 
 
@@ -65,6 +68,19 @@ def _series_label(rows: list[dict[str, Any]], path: Path) -> str:
     run = rows[0].get("run") or (path.parent.name if path.name == METRICS_FILE else path.stem)
     strategy = rows[0]["strategy"]
     return f"{run} ({strategy})" if strategy and strategy not in str(run) else str(run)
+
+
+def empty_panels(rows: list[dict[str, Any]]) -> dict[str, str]:
+    """Panels with nothing to show for these metrics rows → what the panel says instead ("cost", "switches",
+    "expert_time", "interventions")."""
+    checks = {
+        "cost": ("no expert cost in these metrics", not all("cumulative_expert_cost" in r for r in rows)),
+        "switches": ("no context switches in these runs", not any(r.get("context_switches") for r in rows)),
+        "expert_time": ("the expert was never in control", not any(r.get("expert_time_steps") for r in rows)),
+        "interventions": ("no interventions in these runs (β-DAgger mixes actions, it does not intervene)",
+                          not any(r.get("interventions") for r in rows)),
+    }
+    return {name: text for name, (text, nothing) in checks.items() if nothing}
 
 
 def plot_runs(metrics_paths: Sequence[Path | str], out_png: Path | str, *, title: str | None = None) -> Path:
@@ -134,6 +150,13 @@ def plot_runs(metrics_paths: Sequence[Path | str], out_png: Path | str, *, title
     ax_i.set(xlabel="round", ylabel="interventions", title="Interventions per round (% steps gated)")
     for ax in (ax_t, ax_i):
         ax.xaxis.get_major_locator().set_params(integer=True)
+    empty = empty_panels([r for _, rows in series for r in rows])
+    for name, ax in {"cost": ax_k, "switches": ax_c, "expert_time": ax_t, "interventions": ax_i}.items():
+        if name in empty:  # said, instead of an empty panel with a default (negative) axis
+            ax.text(0.5, 0.5, empty[name], transform=ax.transAxes, ha="center", va="center", fontsize=9, wrap=True)
+            ax.set_ylim(0, 1)
+        elif ax in (ax_t, ax_i):
+            ax.set_ylim(bottom=0)
     for ax in (ax_s, ax_k, ax_c, ax_t, ax_i):
         ax.grid(alpha=0.3)
     ax_s.legend(fontsize="small", loc="best")
@@ -146,7 +169,7 @@ def plot_runs(metrics_paths: Sequence[Path | str], out_png: Path | str, *, title
 
 
 def main() -> int:
-    """`lerobot-dagger plot RUN_DIR [RUN_DIR ...] [--out plot.png]`."""
+    """`lerobot-dagger plot RUN_DIR` / `lerobot-dagger plot RUN_DIR RUN_DIR ... --out plot.png`."""
     import argparse
 
     parser = argparse.ArgumentParser(
@@ -155,14 +178,16 @@ def main() -> int:
         "round from RUN_DIR/metrics.jsonl; several runs go on one figure.",
     )
     parser.add_argument("runs", nargs="+", type=Path, help="run directories (or metrics.jsonl files)")
-    parser.add_argument("--out", type=Path, default=None, help="output PNG (default: RUN_DIR/plot.png for one run, "
-                        "./runs_plot.png for several)")
-    parser.add_argument("--title", default=None)
+    parser.add_argument("--out", type=Path, default=None, help="output PNG (default for one run: its own "
+                        f"RUN_DIR/{RUN_FIGURE}, redrawn; required for several)")
+    parser.add_argument("--title", default=None, help="figure title (default: 'DAgger runs')")
     args = parser.parse_args()
     out = args.out
     if out is None:
+        if len(args.runs) > 1:
+            parser.error("--out is required with several runs (one figure for all of them)")
         first = args.runs[0]
-        out = (first if first.is_dir() else first.parent) / "plot.png" if len(args.runs) == 1 else Path("runs_plot.png")
+        out = (first if first.is_dir() else first.parent) / RUN_FIGURE
     try:
         plot_runs(args.runs, out, title=args.title)
     except MetricsError as exc:

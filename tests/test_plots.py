@@ -51,9 +51,24 @@ def test_plot_cli_writes_png(tmp_path):
     b = _write_run(tmp_path / "run_b", "ensemble_dagger")
     assert main(["plot", str(a), str(b), "--out", str(tmp_path / "p.png")]) == 0
     _check_png(tmp_path / "p.png")
-    # One run without --out: RUN_DIR/plot.png.
+    # One run without --out: the run's own figure, redrawn under the loop's name (no second copy).
     assert main(["plot", str(a)]) == 0
-    _check_png(a / "plot.png")
+    _check_png(a / "success_vs_labels.png")
+    assert sorted(p.name for p in a.iterdir()) == ["metrics.jsonl", "success_vs_labels.png"]
+    with pytest.raises(SystemExit):  # several runs need --out
+        main(["plot", str(a), str(b)])
+
+
+def test_panels_with_nothing_to_show_say_so(tmp_path):
+    from lerobot_dagger.plots import empty_panels, plot_runs, read_metrics
+
+    run = _write_run(tmp_path / "beta", "dagger")
+    rows = [r | {"interventions": 0, "context_switches": 0} for r in read_metrics(run)]
+    assert set(empty_panels(rows)) == {"cost", "switches", "interventions"}
+    assert "β-DAgger" in empty_panels(rows)["interventions"]
+    assert empty_panels(read_metrics(run)).keys() == {"cost"}
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    _check_png(plot_runs([run], tmp_path / "beta.png"))
 
 
 def test_plot_bad_input(tmp_path, capsys):
