@@ -36,6 +36,9 @@ from lerobot_dagger.training_view import TrainingView, WeightedFrameSampler
 
 logger = logging.getLogger(__name__)
 
+#: The training's full LeRobot `TrainPipelineConfig`, written once into the run folder.
+TRAIN_CONFIG = "train_config.json"
+
 
 @dataclass(frozen=True)
 class TrainResult:
@@ -219,7 +222,7 @@ def train_policy(
         scheduler=settings.scheduler,
     )
     logger.info(
-        "Training %s on %s (rounds=%s, %s episodes), mode=%s, %d steps × batch %d → %s",
+        "Training %s on %s (rounds=%s, %s episodes), mode=%s, %d steps × batch %d → %s (config: %s)",
         policy.type,
         root,
         rounds,
@@ -228,10 +231,15 @@ def train_policy(
         steps,
         settings.batch_size,
         output_dir,
+        output_dir / TRAIN_CONFIG,
     )
     t0 = time.perf_counter()
-    with plain_argv(), _hooks(settings, episode_weights) as state:
-        lt.train(cfg)
+    try:
+        with plain_argv(), _hooks(settings, episode_weights) as state:
+            lt.train(cfg)
+    finally:  # the whole config once, in a file of the run (the trainer's log dump is filtered out)
+        output_dir.mkdir(parents=True, exist_ok=True)
+        (output_dir / TRAIN_CONFIG).write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
     seconds = time.perf_counter() - t0
 
     checkpoint_dir = (output_dir / "checkpoints" / "last" / "pretrained_model").resolve()

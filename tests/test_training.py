@@ -149,9 +149,10 @@ def test_train_diffusion_tiny(dataset_root, tmp_path):
     assert policy.config.horizon == 8 and policy.config.down_dims == (16, 32)
 
 
-def test_cli_train(dataset_root, tmp_path, capsys):
+def test_cli_train(dataset_root, tmp_path, capsys, caplog):
     from lerobot_dagger import cli
 
+    caplog.set_level("INFO")
     out = tmp_path / "cli_run"
     rc = cli.main(
         [
@@ -182,7 +183,11 @@ def test_cli_train(dataset_root, tmp_path, capsys):
         ]
     )
     assert rc == 0
-    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    # The config once, in a file of the run, not as the trainer's ~150-line log dump.
+    assert json.loads((out / "train_config.json").read_text())["policy"]["dim_model"] == 32
+    printed = capsys.readouterr()
+    assert "'dataset': {" not in printed.err + printed.out and "Training act on" in caplog.text
+    result = json.loads(printed.out.strip().splitlines()[-1])
     assert result["steps"] == 2 and result["num_frames"] == 50
     checkpoint = Path(result["checkpoint_dir"])
     config = json.loads((checkpoint / "config.json").read_text())

@@ -5,7 +5,8 @@ used), the preprocessor's `batch_to_transition` drops custom columns such as `in
 `policy.forward`, and the sampler is hard-coded in `train()`. The seams that need no fork of the trainer and no
 custom policy are the names `train()` looks up in its own module namespace when it runs:
 `make_train_eval_datasets`, `EpisodeAwareSampler`, `update_policy` and `make_pre_post_processors`.
-`trainer_hooks` swaps them for the duration of one `train()` call and always restores them.
+`trainer_hooks` swaps them for the duration of one `train()` call and always restores them; it also keeps the
+trainer's config dump out of the log.
 """
 
 from __future__ import annotations
@@ -86,16 +87,28 @@ def trainer_hooks(
             add_processor_steps(preprocessor, postprocessor, need_view("processors"))
         return preprocessor, postprocessor
 
+    quiet = _ConfigDumpFilter()
     try:
         lt.make_train_eval_datasets = make_train_eval_datasets
         lt.EpisodeAwareSampler = episode_aware_sampler
         lt.update_policy = update_policy
         lt.make_pre_post_processors = make_pre_post_processors
+        logging.getLogger().addFilter(quiet)
         yield state
     finally:
+        logging.getLogger().removeFilter(quiet)
         for n, fn in originals.items():
             setattr(lt, n, fn)
         _HOOK_LOCK.release()
+
+
+class _ConfigDumpFilter(logging.Filter):
+    """Drops the ~150-line config dump `train()` logs first (`logging.info(pformat(cfg.to_dict()))`); the caller
+    writes the config to a file of the run instead."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.funcName == "train" and record.pathname.endswith("lerobot_train.py")
+                    and isinstance(record.msg, str) and record.msg.startswith("{"))
 
 
 @contextlib.contextmanager
