@@ -44,7 +44,10 @@ from lerobot_dagger.training import train_policy
 
 
 def _draccus_command(fn, config_cls) -> int:
-    """Parse `sys.argv` into `config_cls` with LeRobot's `parser.wrap()` and call `fn(cfg)`."""
+    """Parse `sys.argv` into `config_cls` with LeRobot's `parser.wrap()` and call `fn(cfg)`. `--help` of a command
+    with a strategy also lists every strategy's options (draccus shows only those of the `--strategy.type` given)."""
+    import sys
+
     from lerobot.configs import parser
 
     def entry(cfg):
@@ -53,8 +56,38 @@ def _draccus_command(fn, config_cls) -> int:
     # parser.wrap reads the config class off the first parameter's annotation, which must be the class itself
     # (annotations are strings under `from __future__ import annotations`).
     entry.__annotations__["cfg"] = config_cls
-    parser.wrap()(entry)()
+    wants_help = any(a in ("-h", "--help") for a in sys.argv[1:])
+    try:
+        parser.wrap()(entry)()
+    except SystemExit:
+        if wants_help and "strategy" in {f.name for f in dataclasses.fields(config_cls)}:
+            print(strategy_options_help())
+        raise
     return 0
+
+
+def strategy_options_help() -> str:
+    """Every registered strategy, what it is (its module's first docstring line) and its `--strategy.*` options."""
+    import sys
+
+    import textwrap
+    import typing
+
+    lines = ["", "Strategies (`--strategy.type=NAME`; `--strategy.type=NAME --help` describes its options):"]
+    for name in sorted(StrategyConfig.get_known_choices()):
+        cls = StrategyConfig.get_choice_class(name)
+        own = cls.__dict__.get("__doc__") or ""
+        if own.startswith(f"{cls.__name__}("):  # the signature dataclasses write where there is no docstring
+            own = ""
+        doc = (own or sys.modules[cls.__module__].__doc__ or "").strip().split("\n\n")[0]
+        doc = " ".join(doc.split()).removeprefix(f"`{name}`: ")
+        hints = typing.get_type_hints(cls)
+        options = [f"--strategy.{f.name}" + (".*" if dataclasses.is_dataclass(hints[f.name]) else "")
+                   for f in dataclasses.fields(cls)]
+        lines.append("  " + textwrap.shorten(f"{name}: {doc}", width=116, placeholder=" …"))
+        lines += textwrap.wrap(" ".join(options) or "(no options)", width=112, initial_indent="      ",
+                               subsequent_indent="      ")
+    return "\n".join(lines)
 
 
 def _print_json(doc: dict) -> None:
@@ -320,6 +353,7 @@ class TrainConfig:
     policy: PreTrainedConfig | None = None
     # New run folder (must not exist).
     output_dir: Path | None = None
+    # The dataset's repo id (a label for LeRobot; nothing is downloaded).
     repo_id: str = "local/dagger"
     # Rounds to train on (`--rounds='[0,1]'`); unset = all.
     rounds: list[int] | None = None

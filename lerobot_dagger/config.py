@@ -43,8 +43,11 @@ class SceneSettings:
     task: str = "transfer_cube"
     # "state" (joints + object poses) | "pixels_agent_pos" (joints + images of `cameras`)
     obs_type: str = "state"
+    # Cameras of "pixels_agent_pos" (a subset of top, angle, front_close, left_wrist, right_wrist).
     cameras: list[str] = field(default_factory=lambda: ["top"])
+    # Image height of every camera (px), "pixels_agent_pos" only.
     observation_height: int = 480
+    # Image width of every camera (px), "pixels_agent_pos" only.
     observation_width: int = 640
     # Control steps per episode (50 Hz); the evaluation budget is the same for every strategy.
     episode_length: int = envs.EPISODE_LENGTH
@@ -201,6 +204,7 @@ class CostSettings:
     the gated strategies), and the continuation of a queried state's action chunk.
     """
 
+    # The cost of one isolated state query (the unit).
     state_query: float = 1.0
     # C: the cost of one frame of a trajectory, relative to a state query (a demonstration is cheaper per state).
     trajectory_factor: float = 0.2
@@ -281,6 +285,7 @@ class TrainSettings:
 
     # Optimizer steps of a training from scratch.
     steps: int = 3000
+    # Frames per optimizer step.
     batch_size: int = 32
     view: TrainingViewConfig = field(default_factory=TrainingViewConfig)
     # How the loop trains rounds >= 1 on the aggregate (one of TRAIN_MODES): "finetune" starts round r from round
@@ -329,6 +334,7 @@ class TrainSettings:
 class EvalSettings:
     """How a checkpoint is evaluated: the learner alone on held-out seeds, success with a Wilson interval."""
 
+    # Evaluation episodes, one per held-out seed (`evaluate.eval_seeds`).
     episodes: int = 20
     # Parallel env processes.
     num_envs: int = 1

@@ -84,7 +84,9 @@ class RunConfig:
     # How the round-0 demonstrations are executed (shared by every strategy), e.g.
     # `--demos.execution_noise_std=0.02` for DART disturbances with clean labels; plain demonstrations by default.
     demos: BCConfig = field(default_factory=BCConfig)
+    # Correction rounds after round 0 (0 = behaviour cloning on the demonstrations only).
     rounds: int = 2
+    # Episodes collected in each round >= 1 (rollouts, or demonstrations for `bc`).
     episodes_per_round: int = 5
     collection: CollectionSettings = field(default_factory=CollectionSettings)
     # The expert-cost model (`expert_cost` per episode and `cumulative_expert_cost` per round).

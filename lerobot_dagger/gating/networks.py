@@ -23,9 +23,13 @@ from lerobot_dagger.errors import ConfigError
 class GateNetSettings:
     """A gate network and its training (`--strategy.gate_net.*`)."""
 
+    # Hidden layer widths of the MLP.
     hidden: list[int] = field(default_factory=lambda: [128, 128])
+    # Optimizer steps per fit.
     steps: int = 2000
+    # Frames per step.
     batch_size: int = 256
+    # Adam learning rate.
     lr: float = 1e-3
     # Fraction of episodes held out for the gate's validation metrics (accuracy / AUROC per round).
     val_fraction: float = 0.2

@@ -20,17 +20,13 @@ from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, r
 @StrategyConfig.register_subclass("bc")
 @dataclass
 class BCConfig(StrategyConfig):
-    """More expert demonstrations per round; the learner never acts.
+    """More expert demonstrations per round; the learner never acts."""
 
-    Attributes:
-        execution_noise_std: DART disturbance (rad), the stationary std of the noise added to the executed arm
-            joint targets (grippers untouched); 0 = plain demonstrations. Labels are always the clean action.
-        execution_noise_corr: per-step correlation of that noise in [0, 1) (an AR(1) process: 0 = white noise,
-            0.9 ≈ a 10-step, 0.2 s correlation time), so the disturbance moves the arm rather than jittering it
-            inside the joints' friction dead band.
-    """
-
+    # DART disturbance (rad): the stationary std of the noise added to the executed arm joint targets (grippers
+    # untouched); 0 = plain demonstrations. Labels are always the clean action.
     execution_noise_std: float = 0.0
+    # Per-step correlation of that noise in [0, 1) (AR(1): 0 = white noise, 0.9 ≈ a 10-step, 0.2 s correlation
+    # time), so the disturbance moves the arm rather than jittering it inside the joints' friction dead band.
     execution_noise_corr: float = 0.9
 
     @property

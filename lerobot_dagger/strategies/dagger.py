@@ -23,6 +23,7 @@ SCHEDULES = ("constant", "linear", "exponential")
 class DAggerConfig(StrategyConfig):
     # Probability that the expert acts at a step in round 1 (0 = pure learner rollouts, 1 = demonstrations).
     beta: float = 0.5
+    # β over the rounds: "constant" | "linear" (β − slope·(r−1)) | "exponential" (β·decay^(r−1)), floored at beta_min.
     schedule: str = "constant"
     # linear: β decrease per round
     slope: float = 0.1

@@ -32,6 +32,7 @@ class EnsembleDAggerConfig(GatedConfig):
     chi_rate: float = 0.1
     # χ from the doubt at intervention onsets (HG-DAgger's rule) instead of the quantile.
     chi_from_onsets: bool = False
+    # chi_from_onsets: the fewest intervention onsets to fit χ from; fewer fall back to the quantile.
     min_onsets: int = 4
     # τ's fit: fraction of labelled frames whose discrepancy lies above τ.
     tau_rate: float = 0.1

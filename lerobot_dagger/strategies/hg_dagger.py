@@ -28,10 +28,13 @@ from lerobot_dagger.strategies.base import (
 class HGDAggerConfig(StrategyConfig):
     # Take over when ||policy - expert|| (rad / normalized gripper) exceeds this for `window` steps.
     threshold: float = 0.3
+    # Consecutive steps above `threshold` before the takeover.
     window: int = 3
     # Hand back when the distance stays below this for `release_window` steps (hysteresis: <= threshold).
     release_threshold: float = 0.1
+    # Consecutive steps below `release_threshold` before the hand-back.
     release_window: int = 5
+    # The fewest steps of a takeover before it may hand back.
     min_takeover_steps: int = 10
 
     def validate(self) -> None:

@@ -35,7 +35,9 @@ class LazyDAggerConfig(GatedConfig):
     auto_ratio: float = 0.5
     # Fixed thresholds instead of the fit (L2 over the 14 action dims); None = fit from data.
     tau_sup: float | None = None
+    # Fixed hand-back threshold (< tau_sup); None = auto_ratio · τ_sup.
     tau_auto: float | None = None
+    # The classifier's P(discrepancy > τ_sup) above which the expert takes over.
     decision: float = 0.5
     # Std (rad) of the Gaussian noise on the expert's executed arm joints while it supervises.
     noise_std: float = 0.01

@@ -24,6 +24,7 @@ SELECTIONS = ("doubt", "random")
 class LazyDAggerQueryConfig(QueryConfig):
     # α: the fraction of the round's visited states that are labelled, in (0, 1].
     fraction: float = 0.2
+    # "doubt": the states of highest MC-dropout doubt; "random": as many drawn uniformly (the control).
     selection: str = "doubt"
     doubt: DoubtSettings = field(default_factory=DoubtSettings)
 

@@ -40,7 +40,9 @@ class ThriftyDAggerConfig(GatedConfig):
     alpha: float = 0.01
     # Refit δ and β_risk after every episode (the paper's online form); False keeps the round's offline fit.
     refit: bool = True
+    # Discount of the success-Q's Bellman targets.
     gamma: float = 0.9999
+    # Polyak averaging factor of the success-Q's target network.
     polyak: float = 0.995
 
     @property
