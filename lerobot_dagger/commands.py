@@ -69,7 +69,6 @@ def _draccus_command(fn, config_cls) -> int:
 def strategy_options_help() -> str:
     """Every registered strategy, what it is (its module's first docstring line) and its `--strategy.*` options."""
     import sys
-
     import textwrap
     import typing
 
