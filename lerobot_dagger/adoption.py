@@ -203,8 +203,9 @@ def backfill_columns(df: pd.DataFrame, mode: str, dagger_round: int) -> dict[str
 
 
 def _add_features(where: Path, feats: dict, mode: str | None, target_features: dict | None) -> list[str]:
-    """Add the missing DAgger features to `feats` (in place; vectors named like `action`) and take the names of
-    `target_features`; returns the added keys. Raises before anything is written if dtypes / shapes disagree."""
+    """Add the missing DAgger features to `feats` (in place; vectors named like `action`) and the
+    `EPISODE_FILLED` ones of `target_features`, take the names of `target_features`; returns the added keys. Raises
+    before anything is written if dtypes / shapes disagree."""
     dagger = schema.dagger_features()
     new_keys = [k for k in schema.DAGGER_KEYS if k not in feats]
     if new_keys and mode is None:
@@ -212,6 +213,10 @@ def _add_features(where: Path, feats: dict, mode: str | None, target_features: d
     for k in new_keys:
         same_as_action = dagger[k]["shape"] == dagger[schema.ACTION]["shape"]
         feats[k] = {**dagger[k], "names": feats[schema.ACTION]["names"]} if same_as_action else dict(dagger[k])
+    for k in EPISODE_FILLED:
+        if target_features and k in target_features and k not in feats:
+            feats[k] = dict(target_features[k])
+            new_keys.append(k)
     if target_features:
         shared = {k: v for k, v in target_features.items() if k in feats}
         diffs = feature_mismatches(shared, {k: feats[k] for k in shared}, names=False)
@@ -227,7 +232,8 @@ def backfill(root: Path, *, mode: str | None, dagger_round: int | None, target_f
              write: Callable[[Path, object], None]) -> tuple[dict, dict, list[str]]:
     """Compute the backfilled files of the dataset at `root` and hand each to `write(path, arrow_table)`.
 
-    Adds the missing DAgger columns (per `mode`) to every data file and their per-episode stats to every
+    Adds the missing DAgger columns (per `mode`) and the `EPISODE_FILLED` columns `target_features` has (e.g.
+    `next.done`, True on each episode's last frame) to every data file, and their per-episode stats to every
     `meta/episodes` file; sets `dagger_round` of every frame when `dagger_round` is given; takes the feature names
     of `target_features` (names are metadata only; LeRobot's merge compares them). Original columns are carried
     over unchanged. Returns (new info.json dict, new stats dict, added keys); nothing at `root` is modified here.
@@ -248,9 +254,13 @@ def backfill(root: Path, *, mode: str | None, dagger_round: int | None, target_f
     ep_stats: dict[int, dict] = {}
     for p in sorted((root / "data").rglob("*.parquet")):
         table = pq.read_table(p)
-        keep = [c for c in (schema.ACTION, schema.INTERVENTION, "episode_index") if c in table.column_names]
+        keep = [c for c in (schema.ACTION, schema.INTERVENTION, "episode_index", "frame_index")
+                if c in table.column_names]
         df = table.select(keep).to_pandas()
-        cols = backfill_columns(df, mode, dagger_round or 0) if new_keys else {}
+        cols = backfill_columns(df, mode, dagger_round or 0) if set(new_keys) & set(schema.DAGGER_KEYS) else {}
+        if schema.NEXT_DONE in new_keys:  # an episode's frames never span two data files
+            last = df.groupby("episode_index")["frame_index"].transform("max").to_numpy()
+            cols[schema.NEXT_DONE] = df["frame_index"].to_numpy() == last
         if dagger_round is not None:
             cols[schema.DAGGER_ROUND] = np.full(len(df), int(dagger_round), np.int64)
         cols = {k: v for k, v in cols.items() if k in recompute}

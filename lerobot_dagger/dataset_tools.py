@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from lerobot_dagger import adoption, schema
-from lerobot_dagger.adoption import BACKFILL_MODES, backfill_mode
+from lerobot_dagger.adoption import BACKFILL_MODES, EPISODE_FILLED, backfill_mode
 from lerobot_dagger.dataset_lock import DatasetLock
 from lerobot_dagger.errors import DatasetMismatchError
 from lerobot_dagger.lerobot_compat.dataset_fixes import fix_meta_episode_pointers, restore_nans
@@ -103,11 +103,10 @@ def _check_mergeable(sources: list[Path], infos: list[dict], ref: dict) -> None:
             a, b = i.get(attr), infos[0].get(attr)
             if a != b and not (attr == "robot_type" and None in (a, b)):
                 raise DatasetMismatchError(f"{s}: {attr} {a!r}, {sources[0]} has {b!r}")
-    base = {k: v for k, v in ref.items() if k not in schema.DAGGER_KEYS}
+    skip = {*schema.DAGGER_KEYS, *EPISODE_FILLED}  # backfilled where a source lacks them
+    base = {k: v for k, v in ref.items() if k not in skip}
     for s, i in zip(sources, infos, strict=True):
-        diffs = feature_mismatches(
-            base, {k: v for k, v in i["features"].items() if k not in schema.DAGGER_KEYS}, names=False
-        )
+        diffs = feature_mismatches(base, {k: v for k, v in i["features"].items() if k not in skip}, names=False)
         if diffs:
             raise DatasetMismatchError(f"cannot merge {s}: " + "; ".join(diffs))
 
@@ -124,8 +123,10 @@ class SourcePlan:
     round: int | None
 
     def describe(self) -> str:
+        adds = f"adds {', '.join(self.added)}"
         what = (f"backfilled as {'imported demonstrations' if self.mode == 'dataset' else 'lerobot-rollout DAgger'} "
-                f"(mode {self.mode!r}; adds {', '.join(self.added)})" if self.mode else "a lerobot-dagger dataset")
+                f"(mode {self.mode!r}; {adds})" if self.mode else
+                "a lerobot-dagger dataset" + (f" ({adds})" if self.added else ""))
         rnd = f", every episode as round {self.round}" if self.round is not None else ""
         return f"{self.root}: {self.episodes} episodes, {self.frames} frames: {what}{rnd}"
 
@@ -147,23 +148,32 @@ def merge_plan(sources, *, rounds=None, backfill=None) -> list[SourcePlan]:
     for b in backfill:
         if b is not None and b not in BACKFILL_MODES:
             raise ValueError(f"backfill mode {b!r}; expected one of {BACKFILL_MODES} or None")
-    ref = next((i["features"] for i, m in zip(infos, modes, strict=True) if m is None), infos[0]["features"])
+    ref = merge_features(infos, modes)
     _check_mergeable(sources, infos, ref)
-    return [SourcePlan(s, m, [k for k in schema.DAGGER_KEYS if k not in i["features"]] if m else [],
+    return [SourcePlan(s, m, [k for k in (*schema.DAGGER_KEYS, *EPISODE_FILLED) if k in ref and k not in i["features"]],
                        int(i["total_episodes"]), int(i["total_frames"]), r if r is not None else (0 if m else None))
             for s, i, m, r in zip(sources, infos, modes, rounds, strict=True)]
+
+
+def merge_features(infos: list[dict], modes: list[str | None]) -> dict:
+    """The merged dataset's features: the first plugin dataset's (else the first source's), plus the
+    `EPISODE_FILLED` features any source has (filled in for the others)."""
+    ref = next((i["features"] for i, m in zip(infos, modes, strict=True) if m is None), infos[0]["features"])
+    filled = {k: v for i in infos for k, v in i["features"].items() if k in EPISODE_FILLED and k not in ref}
+    return {**ref, **filled}
 
 
 def _stage_source(plan: SourcePlan, info: dict, ref_info: dict, stage: Path, n: int) -> tuple[Path, pd.DataFrame]:
     """The folder to merge for one source (itself, or a backfilled copy in `stage`) and its episode table."""
     src, mode, ref = plan.root, plan.mode, ref_info["features"]
+    lacks_filled = any(k in ref and k not in info["features"] for k in EPISODE_FILLED)
     src_table = read_episode_table(src) if mode is None else None
     names_differ = any(
         info["features"].get(k, {}).get("names") != v.get("names") for k, v in ref.items() if k in info["features"]
     )
     robot_differs = info.get("robot_type") != ref_info.get("robot_type")
     root = src
-    if mode is not None or plan.round is not None or names_differ or robot_differs:
+    if mode is not None or plan.round is not None or names_differ or robot_differs or lacks_filled:
         root = stage / f"src{n}"
         _backfill_dataset(src, root, mode=mode, dagger_round=plan.round, target_features=ref,
                           robot_type=ref_info.get("robot_type") or info.get("robot_type"))
@@ -216,8 +226,8 @@ def _aggregate(sources, out_root: Path, *, repo_id: str, rounds, backfill) -> Pa
     plans = merge_plan(sources, rounds=rounds, backfill=backfill)
     infos = [json.loads((s / "meta/info.json").read_text()) for s in sources]
     ref_info = next((i for i, p in zip(infos, plans, strict=True) if p.mode is None), infos[0])
-    ref_info = {**ref_info, "robot_type": ref_info.get("robot_type") or next(
-        (i.get("robot_type") for i in infos if i.get("robot_type")), None)}
+    ref_info = {**ref_info, "features": merge_features(infos, [p.mode for p in plans]), "robot_type": ref_info.get(
+        "robot_type") or next((i.get("robot_type") for i in infos if i.get("robot_type")), None)}
     with tempfile.TemporaryDirectory(dir=out_root.parent, prefix=f".{out_root.name}.stage-") as stage:
         staged = [_stage_source(p, i, ref_info, Path(stage), n) for n, (p, i) in enumerate(zip(plans, infos,
                                                                                              strict=True))]

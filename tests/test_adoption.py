@@ -12,11 +12,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 from fixtures import tiny_act, tiny_run_config
 
-from lerobot_dagger import adoption, schema
+from lerobot_dagger import adoption, dataset_tools, schema
 from lerobot_dagger.commands import CollectConfig, RecordDemosConfig, collect, record_demos
 from lerobot_dagger.config import CollectionSettings, SceneSettings
 from lerobot_dagger.errors import DatasetMismatchError
@@ -115,6 +116,15 @@ def test_record_demos_into_a_stock_state_dataset_keeps_every_original_value(tmp_
     np.testing.assert_array_equal(old["executed_action"].numpy(), old["action"].numpy())
     assert int(new["control_source"]) == int(schema.ControlSource.EXPERT) and bool(new["next.done"])
     assert not bool(ds[len(ds) - 2]["next.done"])
+    # Merged with a plugin dataset that lacks `next.done`: it is filled in there (True on each last frame).
+    plugin = tmp_path / "plugin"
+    record_demos(RecordDemosConfig(root=plugin, scene=SceneSettings(episode_length=20), episodes=2,
+                                   collection=CollectionSettings(post_success_steps=0)))
+    merged = dataset_tools.aggregate([root, plugin], tmp_path / "merged", repo_id="local/merged")
+    frames = pd.concat(pd.read_parquet(f) for f in sorted((merged / "data").rglob("*.parquet")))
+    last = frames.groupby("episode_index")["frame_index"].transform("max") == frames["frame_index"]
+    np.testing.assert_array_equal(frames["next.done"].to_numpy(bool), last.to_numpy())
+    assert load(merged).num_episodes == 5
 
 
 @pytest.mark.parametrize("kind", ["fps", "camera", "state"])
