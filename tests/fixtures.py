@@ -85,6 +85,41 @@ def plain_dataset(root: Path, features: dict, n_eps: int, rng: np.random.Generat
     return root
 
 
+#: The names stock aloha datasets give their 14 joints.
+MOTORS = {"motors": schema.MOTOR_NAMES}
+CUBE = "Transfer the cube from the right gripper to the left"
+
+
+def foreign_dataset(root: Path, *, fps: int = 50, cameras: dict | None = None, state_dim: int = 14,
+                    env_state: bool = True, n_eps: int = 2, length: int = 12, seed: int = 0) -> Path:
+    """A dataset written by stock LeRobot only (`LeRobotDataset.create`, robot type unset, `next.done`), random
+    values; `cameras` name → (H, W) as videos (then no object poses unless `env_state`)."""
+    from lerobot.datasets import LeRobotDataset
+
+    rng = np.random.default_rng(seed)
+    feats = {"observation.state": {"dtype": "float32", "shape": (state_dim,), "names": MOTORS if state_dim == 14
+                                   else None},
+             "action": {"dtype": "float32", "shape": (14,), "names": MOTORS},
+             "next.done": {"dtype": "bool", "shape": (1,), "names": None}}
+    if env_state:
+        feats["observation.environment_state"] = {"dtype": "float32", "shape": (7,), "names": None}
+    for cam, (h, w) in (cameras or {}).items():
+        feats[f"observation.images.{cam}"] = {"dtype": "video", "shape": (h, w, 3),
+                                              "names": ["height", "width", "channels"]}
+    ds = LeRobotDataset.create(repo_id=f"local/{root.name}", fps=fps, features=feats, root=root, use_videos=True)
+    for _ in range(n_eps):
+        for t in range(length):
+            frame = {k: rng.standard_normal(v["shape"]).astype(np.float32) for k, v in feats.items()
+                     if v["dtype"] == "float32"}
+            frame["next.done"] = np.array([t == length - 1])
+            for cam, (h, w) in (cameras or {}).items():
+                frame[f"observation.images.{cam}"] = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+            ds.add_frame({**frame, "task": CUBE})
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
 def resumed_dataset(root: Path, frames: list[list[dict]]) -> Path:
     """A recorder dataset: `frames[0]`, `frames[1]` as round 1 (seeds 0, 1; success False, True), then reopened
     (several meta-episodes files) and `frames[0]` again as round 2 (seed 5, success)."""

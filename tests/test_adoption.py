@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
-from fixtures import tiny_act, tiny_run_config
+from fixtures import MOTORS, foreign_dataset, tiny_act, tiny_run_config
 
 from lerobot_dagger import adoption, dataset_tools, schema
 from lerobot_dagger.commands import CollectConfig, RecordDemosConfig, collect, record_demos
@@ -27,38 +27,6 @@ from lerobot_dagger.recovery import recover
 from lerobot_dagger.strategies import HGDAggerConfig
 
 BIN = Path(sys.executable).parent
-MOTORS = {"motors": schema.MOTOR_NAMES}
-CUBE = "Transfer the cube from the right gripper to the left"
-
-
-def stock_dataset(root: Path, *, fps: int = 50, cameras: dict | None = None, state_dim: int = 14,
-                  env_state: bool = True, n_eps: int = 2, length: int = 12, seed: int = 0) -> Path:
-    """A dataset written by stock LeRobot only (`LeRobotDataset.create`, robot type unset, `next.done`), random
-    values; `cameras` name → (H, W) as videos (then no object poses unless `env_state`)."""
-    from lerobot.datasets import LeRobotDataset
-
-    rng = np.random.default_rng(seed)
-    feats = {"observation.state": {"dtype": "float32", "shape": (state_dim,), "names": MOTORS if state_dim == 14
-                                   else None},
-             "action": {"dtype": "float32", "shape": (14,), "names": MOTORS},
-             "next.done": {"dtype": "bool", "shape": (1,), "names": None}}
-    if env_state:
-        feats["observation.environment_state"] = {"dtype": "float32", "shape": (7,), "names": None}
-    for cam, (h, w) in (cameras or {}).items():
-        feats[f"observation.images.{cam}"] = {"dtype": "video", "shape": (h, w, 3),
-                                              "names": ["height", "width", "channels"]}
-    ds = LeRobotDataset.create(repo_id=f"local/{root.name}", fps=fps, features=feats, root=root, use_videos=True)
-    for _ in range(n_eps):
-        for t in range(length):
-            frame = {k: rng.standard_normal(v["shape"]).astype(np.float32) for k, v in feats.items()
-                     if v["dtype"] == "float32"}
-            frame["next.done"] = np.array([t == length - 1])
-            for cam, (h, w) in (cameras or {}).items():
-                frame[f"observation.images.{cam}"] = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
-            ds.add_frame({**frame, "task": CUBE})
-        ds.save_episode()
-    ds.finalize()
-    return root
 
 
 def snapshot(root: Path) -> dict:
@@ -98,7 +66,7 @@ def load(root: Path):
 
 
 def test_record_demos_into_a_stock_state_dataset_keeps_every_original_value(tmp_path):
-    root = stock_dataset(tmp_path / "stock")
+    root = foreign_dataset(tmp_path / "stock")
     before = snapshot(root)
     counts = record_demos(RecordDemosConfig(root=root, scene=SceneSettings(episode_length=20), episodes=1,
                                             collection=CollectionSettings(post_success_steps=0)))
@@ -129,9 +97,9 @@ def test_record_demos_into_a_stock_state_dataset_keeps_every_original_value(tmp_
 
 @pytest.mark.parametrize("kind", ["fps", "camera", "state"])
 def test_what_the_scenes_cannot_extend_is_refused_and_left_unchanged(tmp_path, kind):
-    root = {"fps": lambda p: stock_dataset(p, fps=30, n_eps=1, length=4),
-            "camera": lambda p: stock_dataset(p, cameras={"cam_high": (24, 32)}, env_state=False, n_eps=1, length=4),
-            "state": lambda p: stock_dataset(p, state_dim=7, n_eps=1, length=4)}[kind](tmp_path / kind)
+    root = {"fps": lambda p: foreign_dataset(p, fps=30, n_eps=1, length=4),
+            "camera": lambda p: foreign_dataset(p, cameras={"cam_high": (24, 32)}, env_state=False, n_eps=1, length=4),
+            "state": lambda p: foreign_dataset(p, state_dim=7, n_eps=1, length=4)}[kind](tmp_path / kind)
     digest = tree_hash(root)
     want = {"fps": "fps 30", "camera": "cam_high", "state": r"observation.state of size \(7,\)"}[kind]
     with pytest.raises(DatasetMismatchError, match=want):
@@ -140,7 +108,7 @@ def test_what_the_scenes_cannot_extend_is_refused_and_left_unchanged(tmp_path, k
 
 
 def test_an_interrupted_backfill_is_finished_by_the_next_writer(tmp_path, monkeypatch):
-    root = stock_dataset(tmp_path / "stock", n_eps=2)
+    root = foreign_dataset(tmp_path / "stock", n_eps=2)
     before = snapshot(root)
     real_replace, calls = os.replace, []
 
@@ -164,7 +132,7 @@ def test_an_interrupted_backfill_is_finished_by_the_next_writer(tmp_path, monkey
 
 
 def test_a_backfill_interrupted_before_its_commit_leaves_the_originals(tmp_path):
-    root = stock_dataset(tmp_path / "stock", n_eps=1, length=4)
+    root = foreign_dataset(tmp_path / "stock", n_eps=1, length=4)
     digest = tree_hash(root)
     stray = next((root / "data").rglob("*.parquet"))
     (stray.parent / (stray.name + adoption.STAGED_SUFFIX)).write_bytes(b"torn")
@@ -181,7 +149,7 @@ def test_a_hub_style_camera_dataset_takes_a_round_and_stock_lerobot_trains_on_it
     from lerobot_dagger.config import TrainSettings
     from lerobot_dagger.training import train_policy
 
-    root = stock_dataset(tmp_path / "hub", cameras={"top": (480, 640)}, env_state=False, n_eps=2, length=8)
+    root = foreign_dataset(tmp_path / "hub", cameras={"top": (480, 640)}, env_state=False, n_eps=2, length=8)
     before = snapshot(root)
     scene = adoption.dataset_scene(adoption.read_info(root), SceneSettings())
     assert (scene.obs_type, scene.cameras, scene.observation_height, scene.observation_width) == (
@@ -212,10 +180,10 @@ def test_a_hub_style_camera_dataset_takes_a_round_and_stock_lerobot_trains_on_it
     assert "End of training" in out.stdout + out.stderr
 
 
-def test_the_loop_starts_from_a_stock_dataset_and_leaves_it_unchanged(tmp_path):
+def test_the_loop_starts_from_a_foreign_dataset_and_leaves_it_unchanged(tmp_path):
     from lerobot_dagger.loop import read_progress, run
 
-    src = stock_dataset(tmp_path / "stock", n_eps=2, length=12)
+    src = foreign_dataset(tmp_path / "stock", n_eps=2, length=12)
     digest = tree_hash(src)
     out = run(tiny_run_config(tmp_path / "run", initial_dataset=src, episodes_per_round=1, eval_episodes=1))
     assert tree_hash(src) == digest

@@ -56,6 +56,20 @@ def test_record_train_collect_eval(tmp_path, capsys):
     assert printed == json.loads(result.read_text())
     assert printed["n_eval_episodes"] == 2 and 0 <= printed["success_ci_low"] <= printed["success_ci_high"] <= 1
 
+    # ... and so are its checkpoint step folder and its pretrained_model folder, for every command alike.
+    step = next((tmp_path / "run/checkpoints").glob("0*"))
+    for form in (step, step / "pretrained_model"):
+        assert cli.main(["eval", f"--checkpoint={form}", "--eval.episodes=2", *scene]) == 0
+        assert _json_out(capsys)["success_rate"] == printed["success_rate"]
+    assert cli.main(["train", f"--dataset_root={root}", f"--output_dir={tmp_path / 'warm'}", *TINY_ACT,
+                     f"--init_from={step}", "--train.steps=1", "--train.batch_size=4"]) == 0
+    assert _json_out(capsys)["steps"] == 1
+    from lerobot_dagger.policies.act_residual.configuration_act_residual import ACTResidualConfig
+
+    resolved = (step / "pretrained_model").resolve()
+    for form in (tmp_path / "run", step, resolved):
+        assert ACTResidualConfig(base_path=str(form)).base_path == str(resolved)
+
 
 @pytest.mark.parametrize("argv, match", [
     (["record-demos", "--episodes=0"], "episodes=0 is invalid"),

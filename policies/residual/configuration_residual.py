@@ -8,6 +8,7 @@ MLP (256, 256, 256), GELU, dropout 0.1, horizon 5, AdamW 3e-4 with a cosine sche
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -15,7 +16,8 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
-from lerobot_dagger.errors import ConfigError
+from lerobot_dagger.checkpoints import resolve_checkpoint
+from lerobot_dagger.errors import CheckpointNotFoundError, ConfigError
 from lerobot_dagger.policies.residual.base_checkpoint import base_config
 
 
@@ -30,7 +32,8 @@ class ResidualConfig(PreTrainedConfig):
     #: The policy type a base must have; set by each registered subclass.
     base_type: ClassVar[str] = ""
 
-    # The base's `pretrained_model/` folder (validated: exists, is a `base_type` checkpoint).
+    # The base checkpoint: its `pretrained_model/` folder, a checkpoint step folder or its training run folder
+    # (stored as the `pretrained_model/` folder it means; validated: exists, is a `base_type` checkpoint).
     base_path: str | None = None
     # File name → SHA-256 of the base folder, recorded when the residual is built; a changed base is refused.
     base_files: dict[str, str] = field(default_factory=dict)
@@ -38,7 +41,9 @@ class ResidualConfig(PreTrainedConfig):
     horizon: int = 5
     # Steps of each composite chunk executed before the next base + residual query (<= horizon).
     n_action_steps: int = 5
+    # Hidden layer widths of the head's MLP.
     hidden_dims: list[int] = field(default_factory=lambda: [256, 256, 256])
+    # Dropout probability after each hidden layer.
     dropout: float = 0.1
     # Feed the base's action chunk (its first `horizon` steps, normalized) to the head, as the reference does.
     use_base_action: bool = True
@@ -52,14 +57,22 @@ class ResidualConfig(PreTrainedConfig):
     l2_weight: float = 1e-3
     # Soft cap on each residual component: max_residual * tanh(r / max_residual) (the reference caps at 0.4 rad).
     max_residual: float = 0.4
+    # AdamW learning rate of the head (its optimizer preset).
     optimizer_lr: float = 3e-4
+    # AdamW weight decay of the head.
     optimizer_weight_decay: float = 1e-4
+    # Warmup steps of the head's cosine schedule preset.
     scheduler_warmup_steps: int = 100
+    # Decay steps of the head's cosine schedule.
     scheduler_decay_steps: int = 3000
+    # Final LR of the head's cosine schedule.
     scheduler_decay_lr: float = 3e-6
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.base_path:  # any form a checkpoint argument takes; an unresolvable path fails in `check_base`
+            with contextlib.suppress(CheckpointNotFoundError):
+                self.base_path = str(resolve_checkpoint(self.base_path))
         checks = [
             ("horizon", self.horizon, isinstance(self.horizon, int) and self.horizon >= 1, "an integer >= 1"),
             ("n_action_steps", self.n_action_steps,
