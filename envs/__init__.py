@@ -10,7 +10,7 @@ model is compiled until an env is made) and LeRobot's `EnvConfig` type `aloha_da
 from __future__ import annotations
 
 from lerobot_dagger.envs.aloha.scene import CAMERAS
-from lerobot_dagger.envs.lerobot_env import AlohaDaggerEnvConfig
+from lerobot_dagger.envs.lerobot_env import AlohaDaggerEnvConfig, observation_settings
 from lerobot_dagger.envs.registry import EPISODE_LENGTH, TASKS, TaskSpec, get_task, make_env, make_expert
 
 __all__ = [
@@ -22,4 +22,5 @@ __all__ = [
     "get_task",
     "make_env",
     "make_expert",
+    "observation_settings",
 ]

@@ -22,6 +22,21 @@ from lerobot_dagger.envs.registry import EPISODE_LENGTH, TASKS, task_for_lerobot
 from lerobot_dagger.schema import ACTION_DIM
 
 
+def observation_settings(input_features: dict[str, dict]) -> dict | None:
+    """What a scene must observe for a policy with these `input_features` (a policy `config.json`'s, image shapes
+    (C, H, W)): {"obs_type": "state"} when it reads `observation.environment_state`, else "pixels_agent_pos" with
+    its `cameras`, `observation_height` and `observation_width`; None when it reads neither."""
+    cams = {k.removeprefix(f"{OBS_IMAGES}."): v["shape"] for k, v in input_features.items()
+            if k.startswith(f"{OBS_IMAGES}.")}
+    if OBS_ENV_STATE in input_features:
+        return {"obs_type": "state"}
+    if not cams:
+        return None
+    (_, h, w), *_ = cams.values()
+    return {"obs_type": "pixels_agent_pos", "cameras": list(cams), "observation_height": int(h),
+            "observation_width": int(w)}
+
+
 @EnvConfig.register_subclass("aloha_dagger")
 @dataclass
 class AlohaDaggerEnvConfig(EnvConfig):
@@ -79,16 +94,12 @@ class AlohaDaggerEnvConfig(EnvConfig):
                 f"a local checkpoint folder; got {path!r})"
             )
         inputs = json.loads(config.read_text()).get("input_features") or {}
-        cams = {k.removeprefix(f"{OBS_IMAGES}."): v["shape"] for k, v in inputs.items() if k.startswith(OBS_IMAGES)}
-        if OBS_ENV_STATE in inputs:
-            self.obs_type = "state"
-        elif cams:
-            (_, h, w), *_ = cams.values()  # policies' image features are (C, H, W)
-            self.obs_type, self.cameras = "pixels_agent_pos", list(cams)
-            self.observation_height, self.observation_width = int(h), int(w)
-        else:
+        settings = observation_settings(inputs)
+        if settings is None:
             raise ValueError(f"--env.obs_type is needed: the policy at {path} reads neither "
                              f"{OBS_ENV_STATE} nor cameras (input features {sorted(inputs)})")
+        for name, value in settings.items():
+            setattr(self, name, value)
 
     @property
     def package_name(self) -> str:

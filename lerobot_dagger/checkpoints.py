@@ -51,6 +51,19 @@ def checkpoint_hash(path: str | Path) -> str:
     return _file_hash(str(weights.resolve()), st.st_size, st.st_mtime_ns)
 
 
+def scene_for_policy(checkpoint: str | Path, scene):
+    """`scene` (a `config.SceneSettings`) observing what the checkpoint's policy reads: object poses ("state") or its
+    cameras at its image size (`envs.observation_settings`); `scene` itself when the policy reads neither."""
+    import dataclasses
+    import json
+
+    from lerobot_dagger.envs import observation_settings
+
+    inputs = json.loads((resolve_checkpoint(checkpoint) / "config.json").read_text()).get("input_features") or {}
+    settings = observation_settings(inputs)
+    return scene if settings is None else dataclasses.replace(scene, **settings)
+
+
 def check_policy_features(checkpoint: str | Path, features: dict[str, dict], *, where: str) -> None:
     """Refuse a checkpoint whose input / output features the scene cannot give or take, naming both sides.
 

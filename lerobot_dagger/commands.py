@@ -22,6 +22,7 @@ from pathlib import Path
 
 from lerobot.configs.policies import PreTrainedConfig
 
+from lerobot_dagger.checkpoints import check_policy_features, scene_for_policy
 from lerobot_dagger.collection import collect_round, collection_seed, scene_for_dataset
 from lerobot_dagger.config import (
     CollectionSettings,
@@ -265,7 +266,6 @@ class TeleopConfig:
 def teleop(cfg: TeleopConfig) -> dict:
     """Run a teleop session as `cfg` says; returns what it saved. Everything is checked before the dataset is
     touched: the settings, the checkpoint against the scene, and the device (its package and the hardware)."""
-    from lerobot_dagger.checkpoints import check_policy_features
     from lerobot_dagger.collection import open_recorder
     from lerobot_dagger.teleop.devices import make_device
     from lerobot_dagger.teleop.session import run_teleop
@@ -275,7 +275,7 @@ def teleop(cfg: TeleopConfig) -> dict:
         raise ConfigError("--checkpoint=<pretrained_model or run folder> is required: the policy to correct")
     _validate_collection(cfg.scene, cfg.collection, cfg.teleop, cfg.cost)
     root = Path(cfg.root)
-    scene = scene_for_dataset(root, cfg.scene)
+    scene = scene_for_dataset(root, scene_for_policy(cfg.checkpoint, cfg.scene))  # an existing dataset decides
     check_policy_features(cfg.checkpoint, scene.features(cfg.collection.use_videos),
                           where=f"task={scene.task}, obs_type={scene.obs_type}")
     device = make_device(cfg.teleop)
@@ -305,7 +305,8 @@ def teleop_main() -> int:
 # -------------------------------------------------------------------------------------------------------- eval
 @dataclass
 class EvalConfig:
-    """`lerobot-dagger eval`: success rate of a checkpoint with a Wilson 95% interval on held-out seeds."""
+    """`lerobot-dagger eval`: success rate of a checkpoint with a Wilson 95% interval on held-out seeds. The scene
+    observes what the policy reads (object poses, or its cameras at its image size), whatever `--scene.obs_type`."""
 
     # The policy: a pretrained_model, checkpoint step or training run folder.
     checkpoint: str | None = None
@@ -322,8 +323,9 @@ def evaluate_checkpoint(cfg: EvalConfig) -> dict:
     if cfg.checkpoint is None:
         raise ConfigError("--checkpoint=<pretrained_model or run folder> is required")
     cfg.scene.validate()
-    result = evaluate(cfg.checkpoint, cfg.scene, cfg.eval, seed=cfg.seed)
-    out = {"checkpoint": str(cfg.checkpoint), "task": cfg.scene.task, **result.as_dict()}
+    scene = scene_for_policy(cfg.checkpoint, cfg.scene)  # a camera policy is shown its cameras
+    result = evaluate(cfg.checkpoint, scene, cfg.eval, seed=cfg.seed)
+    out = {"checkpoint": str(cfg.checkpoint), "task": scene.task, **result.as_dict()}
     if cfg.output is not None:
         Path(cfg.output).write_text(json.dumps(out, indent=2))
     return out

@@ -18,8 +18,15 @@ import pytest
 from fixtures import MOTORS, foreign_dataset, tiny_act, tiny_run_config
 
 from lerobot_dagger import adoption, dataset_tools, schema
-from lerobot_dagger.commands import CollectConfig, RecordDemosConfig, collect, record_demos
-from lerobot_dagger.config import CollectionSettings, SceneSettings
+from lerobot_dagger.commands import (
+    CollectConfig,
+    EvalConfig,
+    RecordDemosConfig,
+    collect,
+    evaluate_checkpoint,
+    record_demos,
+)
+from lerobot_dagger.config import CollectionSettings, EvalSettings, SceneSettings
 from lerobot_dagger.errors import DatasetMismatchError
 from lerobot_dagger.integrity import verify
 from lerobot_dagger.provenance import read_episode_table
@@ -166,6 +173,10 @@ def test_a_hub_style_camera_dataset_takes_a_round_and_stock_lerobot_trains_on_it
     assert verify(root).ok
     ds = load(root)
     assert ds.num_episodes == 3 and ds[len(ds) - 1]["observation.images.top"].shape == (3, 480, 640)
+    # `eval` shows the camera policy its camera without being told (the scene's default is state observations).
+    result = evaluate_checkpoint(EvalConfig(checkpoint=str(ckpt), scene=SceneSettings(episode_length=4),
+                                            eval=EvalSettings(episodes=1)))
+    assert result["n_eval_episodes"] == 1
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     out = subprocess.run(
         [str(BIN / "lerobot-train"), "--dataset.repo_id=local/hub", f"--dataset.root={root}", "--policy.type=act",

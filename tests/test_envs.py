@@ -234,6 +234,28 @@ def test_lerobot_env_config_is_registered_and_makes_envs():
     assert "AlohaDaggerEnvConfig lerobot_dagger/Insertion-v0" in out.stdout
 
 
+def test_lerobot_env_config_observes_what_the_policy_reads(tmp_path, monkeypatch):
+    """Unset, `--env.obs_type` follows the input features of `--policy.path`'s checkpoint, else asks for itself."""
+    import json
+
+    monkeypatch.setattr(sys, "argv", ["lerobot-eval"])
+    with pytest.raises(ValueError, match="--env.obs_type is needed"):
+        AlohaDaggerEnvConfig()
+    policy = tmp_path / "pretrained_model"
+    policy.mkdir()
+    features = {"observation.state": {"type": "STATE", "shape": [14]},
+                "observation.images.top": {"type": "VISUAL", "shape": [3, 96, 128]}}
+    (policy / "config.json").write_text(json.dumps({"type": "act", "input_features": features}))
+    monkeypatch.setattr(sys, "argv", ["lerobot-eval", f"--policy.path={policy}"])
+    config = AlohaDaggerEnvConfig()
+    assert (config.obs_type, config.cameras, config.observation_height, config.observation_width) == (
+        "pixels_agent_pos", ["top"], 96, 128)
+    features["observation.environment_state"] = {"type": "ENV", "shape": [7]}
+    (policy / "config.json").write_text(json.dumps({"type": "act", "input_features": features}))
+    assert AlohaDaggerEnvConfig().obs_type == "state"
+    assert AlohaDaggerEnvConfig(obs_type="pixels").obs_type == "pixels"  # given, it is kept
+
+
 def test_every_task_table_is_derived_from_the_registry():
     """Gym ids, the LeRobot EnvConfig's tasks and feature sizes, the env's task, the expert classes: all from TASKS."""
     registered = {env_id: spec for env_id, spec in gym.registry.items() if spec.entry_point == GYM_ENTRY_POINT}
