@@ -20,3 +20,13 @@ def dataset_root(tmp_path_factory):
     from fixtures import segments_dataset
 
     return segments_dataset(tmp_path_factory.mktemp("ds") / "dagger")
+
+
+#: The longest test files (minutes each), handed out first: pytest-xdist gives whole files (`--dist loadfile`) to
+#: the two workers in collection order, and a long file started last would keep one worker busy alone at the end.
+SLOW_FILES_FIRST = ("test_readme.py", "test_loop.py", "test_adoption.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the order within a file is kept
