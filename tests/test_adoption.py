@@ -150,7 +150,7 @@ def test_a_backfill_interrupted_before_its_commit_leaves_the_originals(tmp_path)
 # ---------------------------------------------------------------------------------------------------- camera
 
 
-def test_a_hub_style_camera_dataset_takes_a_round_and_stock_lerobot_trains_on_it(tmp_path):
+def test_a_hub_style_camera_dataset_takes_a_round_and_stock_lerobot_trains_on_it(tmp_path, capfd):
     """Top camera 480×640 (video) + state, as the hub's aloha sets: a policy trained on it collects an HG-DAgger
     round into it, and stock `lerobot-train` trains on the result."""
     from lerobot_dagger.config import TrainSettings
@@ -158,6 +158,7 @@ def test_a_hub_style_camera_dataset_takes_a_round_and_stock_lerobot_trains_on_it
 
     root = foreign_dataset(tmp_path / "hub", cameras={"top": (480, 640)}, env_state=False, n_eps=2, length=8)
     before = snapshot(root)
+    capfd.readouterr()  # what stock LeRobot printed while the test built its dataset
     scene = adoption.dataset_scene(adoption.read_info(root), SceneSettings())
     assert (scene.obs_type, scene.cameras, scene.observation_height, scene.observation_width) == (
         "pixels_agent_pos", ["top"], 480, 640)
@@ -177,6 +178,10 @@ def test_a_hub_style_camera_dataset_takes_a_round_and_stock_lerobot_trains_on_it
     result = evaluate_checkpoint(EvalConfig(checkpoint=str(ckpt), scene=SceneSettings(episode_length=4),
                                             eval=EvalSettings(episodes=1)))
     assert result["n_eval_episodes"] == 1
+    # The plugin picks a working video backend quietly: torchcodec, which cannot load here (no FFmpeg shared
+    # libraries), would otherwise print its multi-line load error each time a video dataset is opened.
+    printed = capfd.readouterr()
+    assert "torchcodec" not in printed.err + printed.out and "Traceback" not in printed.err
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     out = subprocess.run(
         [str(BIN / "lerobot-train"), "--dataset.repo_id=local/hub", f"--dataset.root={root}", "--policy.type=act",
