@@ -22,9 +22,11 @@ def dataset_root(tmp_path_factory):
     return segments_dataset(tmp_path_factory.mktemp("ds") / "dagger")
 
 
-#: The longest test files (minutes each), handed out first: pytest-xdist gives whole files (`--dist loadfile`) to
-#: the two workers in collection order, and a long file started last would keep one worker busy alone at the end.
-SLOW_FILES_FIRST = ("test_readme.py", "test_loop.py", "test_adoption.py")
+#: The longest test files, longest first (`--durations=0`, 2 workers: 183, 145, 66, 51, 51, 49, 44, 39 s), handed out
+#: first: pytest-xdist gives whole files (`--dist loadfile`) to the two workers in collection order, and a long file
+#: started last would keep one worker busy alone at the end.
+SLOW_FILES_FIRST = ("test_readme.py", "test_loop.py", "test_adoption.py", "test_benchmarks.py", "test_recorder.py",
+                    "test_integrity.py", "test_residual.py", "test_rollout.py")
 
 
 def pytest_collection_modifyitems(items):
