@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fixtures import load_stock, tiny_run_config
+from fixtures import data_frames, foreign_dataset, load_stock, tiny_run_config
 
 from lerobot_dagger import cli, schema
 from lerobot_dagger.collection import collection_seed
@@ -107,6 +107,22 @@ def test_discard_and_stop_leave_nothing_of_the_episode(checkpoint, tmp_path):
     assert _teleop(root, checkpoint, events, tmp_path, "--episodes=3") == 0
     after = read_episode_table(root)
     assert after.equals(before) and load_stock(root).num_episodes == 1
+
+
+def test_a_person_corrects_into_a_dataset_stock_lerobot_recorded(checkpoint, tmp_path):
+    """The stock dataset's episodes are backfilled in place (values unchanged) and the session appends round 1."""
+    root = foreign_dataset(tmp_path / "stock", n_eps=1, length=10)
+    before = data_frames(root)
+    events = [{"step": 5, "event": "correct"}, {"step": 6, "move": [0, 0, 1], "steps": 5}, {"step": 15,
+              "event": "correct"}]
+    assert _teleop(root, checkpoint, events, tmp_path, "--episodes=1") == 0
+    table = read_episode_table(root)
+    assert table["strategy"].tolist() == ["imported", "teleop"] and table["dagger_round"].tolist() == [0, 1]
+    after = data_frames(root)
+    for key in before.columns:
+        np.testing.assert_array_equal(np.stack(after[key][:10]), np.stack(before[key]))
+    human = after[after["control_source"] == int(schema.ControlSource.HUMAN)]
+    assert len(human) >= 10 and human["intervention"].all()
 
 
 def test_the_teleop_command_refuses_what_it_cannot_do_before_writing(checkpoint, tmp_path, capsys):
