@@ -11,8 +11,9 @@ per-frame DAgger columns (`schema`). Before the plugin appends a round to it:
 * `adopt(root)` adds the DAgger columns to the existing episodes **in place**: every original column and file is
   kept byte for byte in value (data files are rewritten with the new columns appended; videos are not touched),
   the user's own features are kept. The frames are marked as imported: `control_source=dataset` (who acted is not
-  known), `expert_labeled=True` (the dataset's `action` is its demonstrator's label, what LeRobot trains on),
-  `expert_action` NaN (the plugin's expert never labelled them), no interventions, or, for a dataset with
+  known), `expert_labeled=False` and `expert_action` NaN (no label of the plugin's expert is claimed, so they count
+  no expert labels or cost; the training view still trains on their `action`, the demonstrator's), no
+  interventions, or, for a dataset with
   LeRobot's `intervention` column (`lerobot-rollout --strategy.type=dagger`), intervention frames as human
   corrections and the others as policy steps. The episode table names them `source="dataset:<repo_id>/<ep>"`,
   `strategy="imported"`, round 0.
@@ -183,7 +184,7 @@ def backfill_columns(df: pd.DataFrame, mode: str, dagger_round: int) -> dict[str
     if mode == "dataset":
         iv = np.zeros(n, bool)
         cs = np.full(n, int(schema.ControlSource.DATASET), np.int64)
-        el = np.ones(n, bool)
+        el = np.zeros(n, bool)  # no label claimed; the training view still trains on `control_source=dataset` frames
         pol, exp, seg = nan, nan, np.full(n, int(schema.Segment.NONE), np.int64)
     elif mode == "rollout":
         iv = df[schema.INTERVENTION].to_numpy(bool).reshape(-1)

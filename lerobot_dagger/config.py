@@ -229,7 +229,8 @@ class TrainingViewConfig:
     Modes:
         "all": every frame, uniformly (stock LeRobot behaviour; `action` as recorded, padding only past the
             episode end).
-        "labels": only frames whose `action` is an expert label (`expert_labeled`), uniformly; in each sampled
+        "labels": only frames whose `action` is an expert label (`expert_labeled`) or a demonstrator's action
+            imported from another tool's dataset (`control_source=dataset`, `adoption`), uniformly; in each sampled
             chunk, targets outside the contiguous labelled run containing the frame are padding
             (`action_is_pad=True`), e.g. a 7-frame correction trained with chunk 20 contributes 7, 6, ... valid
             targets, never the autonomous actions that followed it.

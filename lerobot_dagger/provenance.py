@@ -90,16 +90,17 @@ def episode_counts(intervention: np.ndarray, control_source: np.ndarray, expert_
     * `n_interventions`: takeovers, i.e. maximal runs of `intervention == True`.
     * `n_intervention_steps`: frames with `intervention == True`.
     * `n_context_switches`: frames where `control_source` differs from the previous frame.
-    * `expert_steps`: frames where the executed action did not come from the policy
-      (`control_source != POLICY`: expert, human or β-mix expert), "expert time" in steps (÷ fps for seconds).
+    * `expert_steps`: frames where the expert, a human or the β-mix expert acted (neither the policy nor an
+      imported frame, `control_source=dataset`), "expert time" in steps (÷ fps for seconds).
     """
     cs = np.asarray(control_source).reshape(-1)
+    driven = (cs != int(schema.ControlSource.POLICY)) & (cs != int(schema.ControlSource.DATASET))
     return {
         "n_expert_labels": int(np.count_nonzero(np.asarray(expert_labeled, dtype=bool))),
         "n_interventions": _runs(intervention),
         "n_intervention_steps": int(np.count_nonzero(np.asarray(intervention, dtype=bool))),
         "n_context_switches": int(np.count_nonzero(cs[1:] != cs[:-1])) if cs.size > 1 else 0,
-        "expert_steps": int(np.count_nonzero(cs != int(schema.ControlSource.POLICY))),
+        "expert_steps": int(np.count_nonzero(driven)),
     }
 
 

@@ -247,7 +247,13 @@ class TrainingView(torch.utils.data.Dataset):
         self.ep_start = starts[seg].astype(np.int64)
         self.ep_end = ends[seg].astype(np.int64)
 
+        #: (N,) bool: the frame's `action` is a training target of the label modes: an expert label, or the
+        #: demonstrator's action of a frame imported from a dataset another tool recorded (`control_source=dataset`,
+        #: which claims no label of the plugin's expert)
         self.expert_labeled = self._flag(EXPERT_LABELED)
+        control = self._columns.get(CONTROL_SOURCE)
+        if self.expert_labeled is not None and control is not None:
+            self.expert_labeled |= control.numpy().reshape(self._n) == int(ControlSource.DATASET)
         self.intervention = self._flag(INTERVENTION)
         rounds = self._columns.get(DAGGER_ROUND)
         self.dagger_round = None if rounds is None else rounds.numpy().astype(np.int64)
@@ -258,7 +264,6 @@ class TrainingView(torch.utils.data.Dataset):
                     f"{meta.repo_id!r} lacks (features: {sorted(meta.features)})"
                 )
             self.label_start, self.label_end = _runs(self.expert_labeled, self.ep_start, self.ep_end)
-            control = self._columns.get(CONTROL_SOURCE)
             if control is not None:  # a chunk's target at j counts only if the expert drove every step from i to j
                 policy_acted = control.numpy().reshape(self._n) == int(ControlSource.POLICY)
                 self.label_end = np.minimum(self.label_end, _next_flagged(policy_acted, self.ep_end) + 1)

@@ -86,8 +86,9 @@ def test_record_demos_into_a_stock_state_dataset_keeps_every_original_value(tmp_
     ds = load(root)
     assert ds.num_episodes == 3 and ds.meta.features["action"]["names"] == MOTORS
     old, new = ds[0], ds[len(ds) - 1]
-    assert int(old["control_source"]) == int(schema.ControlSource.DATASET) and bool(old["expert_labeled"])
+    assert int(old["control_source"]) == int(schema.ControlSource.DATASET) and not bool(old["expert_labeled"])
     assert np.isnan(old["expert_action"].numpy()).all()  # no label of the plugin's expert is claimed
+    assert table["n_expert_labels"].tolist()[:2] == [0, 0] and table["expert_steps"].tolist()[:2] == [0, 0]
     np.testing.assert_array_equal(old["executed_action"].numpy(), old["action"].numpy())
     assert int(new["control_source"]) == int(schema.ControlSource.EXPERT) and bool(new["next.done"])
     assert not bool(ds[len(ds) - 2]["next.done"])
@@ -208,3 +209,20 @@ def test_the_loop_starts_from_a_foreign_dataset_and_leaves_it_unchanged(tmp_path
     assert table["strategy"].tolist()[:2] == ["imported", "imported"]
     assert read_progress(out)["completed_rounds"] == [0, 1]
     assert verify(out / "dataset").ok
+
+
+def test_imported_frames_are_training_targets_of_the_label_modes(tmp_path):
+    """No expert label is claimed for them, yet "labels" / "weighted" training samples them as any demonstration."""
+    from lerobot.datasets import LeRobotDataset
+
+    from lerobot_dagger.config import TrainingViewConfig
+    from lerobot_dagger.training_view import TrainingView
+
+    root = foreign_dataset(tmp_path / "stock", n_eps=2, length=8)
+    adoption.adopt(root)
+    ds = LeRobotDataset("local/stock", root=root, delta_timestamps={"action": [i / 50 for i in range(5)]},
+                        video_backend="pyav")
+    for mode in ("labels", "weighted"):
+        view = TrainingView(ds, TrainingViewConfig(mode=mode))
+        assert (view.frame_weights() > 0).all()
+        assert not view[0]["action_is_pad"].any() and view[7]["action_is_pad"].tolist() == [False] + [True] * 4

@@ -57,12 +57,12 @@ def test_aggregate_demo_with_rounds_backfills(datasets):
     assert t["strategy"].tolist() == ["imported", "imported", "hg_dagger", "hg_dagger", "hg_dagger"]
     assert t["seed"].tolist()[2:] == [0, 1, 5] and t["source"][0] == "dataset:local/demo/0"
     r = round_table(out)
-    assert r["expert_labels"].tolist() == [40, 20, 10] and r["interventions"].tolist() == [0, 2, 1]
+    assert r["expert_labels"].tolist() == [0, 20, 10] and r["interventions"].tolist() == [0, 2, 1]
     ds = LeRobotDataset("local/merged", root=out, video_backend="pyav")
     assert ds.num_episodes == 5 and len(ds) == 130
     demo0 = ds[0]
     assert not bool(demo0["intervention"]) and int(demo0["control_source"]) == int(schema.ControlSource.DATASET)
-    assert bool(demo0["expert_labeled"]) and bool(np.isnan(demo0["policy_action"].numpy()).all())
+    assert not bool(demo0["expert_labeled"]) and bool(np.isnan(demo0["policy_action"].numpy()).all())
     assert bool(np.isnan(demo0["expert_action"].numpy()).all())  # the plugin's expert never labelled it
     np.testing.assert_array_equal(demo0["executed_action"].numpy(), demo0["action"].numpy())
     assert bool(np.isnan(ds[40]["expert_action"].numpy()).all())  # NaN survives LeRobot's aggregation
