@@ -92,6 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     if not os.environ.get("DISPLAY"):
         # Headless: MuJoCo's EGL backend renders offscreen; it must be chosen before mujoco is imported.
         os.environ.setdefault("MUJOCO_GL", "egl")
+    # SVT-AV1 (LeRobot's default video encoder) prints ~20 info lines per encoded episode; its errors still show.
+    os.environ.setdefault("SVT_LOG", "1")
     from lerobot.utils.import_utils import register_third_party_plugins
 
     register_third_party_plugins()  # LeRobot plugins (policies, envs, ...) installed beside this one

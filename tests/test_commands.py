@@ -115,3 +115,14 @@ def test_info_cli(tmp_path, capsys):
 def test_unknown_command_suggests_one(capsys):
     assert cli.main(["colect"]) == 2
     assert "did you mean 'collect'" in capsys.readouterr().err
+
+
+def test_camera_collection_is_quiet(tmp_path, capfd):
+    """Recording a camera dataset prints the result, not the video encoder's banner or torchcodec's load error."""
+    root = tmp_path / "cam"
+    assert cli.main(["record-demos", f"--root={root}", "--episodes=1", "--scene.episode_length=5",
+                     "--scene.obs_type=pixels_agent_pos", "--scene.observation_height=24",
+                     "--scene.observation_width=32", "--collection.post_success_steps=0"]) == 0
+    printed = capfd.readouterr()
+    assert '"episodes": 1' in printed.out
+    assert "Svt[" not in printed.err and "torchcodec" not in printed.err and "Traceback" not in printed.err
