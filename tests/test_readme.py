@@ -34,11 +34,11 @@ def inputs(tmp_path_factory) -> dict[str, str]:
     from lerobot_dagger.loop import run
 
     base = tmp_path_factory.mktemp("readme")
-    out = run(tiny_run_config(base / "run", eval_episodes=1))
+    out = run(tiny_run_config(base / "run", rounds=0, eval_episodes=1))
     rollout = plain_dataset(base / "rollout", {**PLAIN_FEATURES, "intervention": {"dtype": "bool", "shape": (1,),
                                                                                    "names": None}},
                             1, np.random.default_rng(0), intervention=True)
-    return {"DATASET": str(out / "dataset"), "CKPT": str(out / "train/round_01/checkpoints/last/pretrained_model"),
+    return {"DATASET": str(out / "dataset"), "CKPT": str(out / "train/round_00/checkpoints/last/pretrained_model"),
             "ROLLOUT": str(rollout), "BASE": str(base)}
 
 
