@@ -73,3 +73,16 @@ def test_the_bring_your_own_dataset_commands_run_as_written(inputs, tmp_path):
     assert len(merged) == len(table) + len(read_episode_table(inputs["DATASET"]))
     assert read_episode_table(tmp_path / "out/imported")["dagger_round"].tolist() == [1]
     shutil.rmtree(tmp_path / "out")
+
+
+def test_the_residual_commands_run_as_written(inputs):
+    """Stock `lerobot-train` trains the `act_residual` type on a frozen base (pinned by its file hashes), stock
+    `lerobot-eval` runs its checkpoint in the plugin's scene."""
+    from lerobot_dagger.policies.residual.base_checkpoint import file_hashes
+
+    out = Path(inputs["BASE"]) / "residual_out"
+    run_lines(readme_commands("residual"), {**inputs, "OUT": str(out), "STEPS": "2"})
+    config = json.loads((out / "residual/checkpoints/last/pretrained_model/config.json").read_text())
+    assert config["type"] == "act_residual" and config["base_path"] == str(Path(inputs["CKPT"]).resolve())
+    assert config["base_files"] == file_hashes(inputs["CKPT"])
+    assert json.loads((out / "residual_eval/eval_info.json").read_text())["overall"]["n_episodes"] == 1

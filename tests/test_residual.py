@@ -1,14 +1,11 @@
 """The residual policy types (`lerobot_dagger.policies`): a head on a frozen ACT / diffusion base, trained through the
-loop's `--train.mode=residual` and through stock `lerobot-train`, evaluated by stock `lerobot-eval`. Real tiny
-policies, real datasets, real rollouts."""
+loop's `--train.mode=residual` (stock `lerobot-train` / `lerobot-eval` on the type: the README's commands,
+`test_readme.py`). Real tiny policies, real datasets, real rollouts."""
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +24,6 @@ from lerobot_dagger.policies.residual.modeling_residual import residual_targets
 from lerobot_dagger.strategies import HGDAggerConfig
 from lerobot_dagger.training import train_policy
 from lerobot_dagger.training_view import frame_weights
-
-BIN = Path(sys.executable).parent
 
 
 @pytest.fixture(scope="module")
@@ -165,33 +160,6 @@ def test_residual_mode_refuses_a_mismatched_head_type(tmp_path):
     cfg.train.residual = DiffusionResidualConfig(device="cpu")
     with pytest.raises(ConfigError, match="train.residual.type='diffusion_residual' is invalid for policy.type='act'"):
         cfg.validate()
-
-
-def test_stock_lerobot_train_and_eval_run_the_residual_type(residual_run, tmp_path):
-    """`lerobot-train --policy.type=act_residual --policy.discover_packages_path=lerobot_dagger.policies`, then
-    stock `lerobot-eval` on its checkpoint in the plugin's scene."""
-    base, _ = _checkpoints(residual_run)
-    env = os.environ | {"MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
-    train = [str(BIN / "lerobot-train"), "--policy.type=act_residual",
-             "--policy.discover_packages_path=lerobot_dagger.policies", f"--policy.base_path={base}",
-             "--policy.hidden_dims=[8]", "--policy.device=cpu", "--policy.push_to_hub=false",
-             "--dataset.repo_id=local/run", f"--dataset.root={residual_run / 'dataset'}",
-             "--dataset.video_backend=pyav", "--num_workers=0", "--steps=2", "--batch_size=4", "--save_freq=2",
-             "--wandb.enable=false", f"--output_dir={tmp_path / 'train'}"]
-    out = subprocess.run(train, capture_output=True, text=True, timeout=300, env=env)
-    assert out.returncode == 0, out.stderr[-3000:]
-    checkpoint = tmp_path / "train/checkpoints/last/pretrained_model"
-    assert json.loads((checkpoint / "config.json").read_text())["base_files"] == file_hashes(base)
-    # `--policy.discover_packages_path` next to `--policy.path` is passed on to the policy config by lerobot-eval
-    # 0.6.1, so the plugin loads through another key the parser treats the same way.
-    evaluate = [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu",
-                "--plugins.discover_packages_path=lerobot_dagger.policies", "--env.type=aloha_dagger",
-                "--env.task=TransferCube-v0", "--env.obs_type=state", "--env.episode_length=10",
-                "--env.discover_packages_path=lerobot_dagger.envs", "--eval.n_episodes=1", "--eval.batch_size=1",
-                f"--output_dir={tmp_path / 'eval'}"]
-    out = subprocess.run(evaluate, capture_output=True, text=True, timeout=300, env=env)
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
 
 
 def test_a_residual_on_a_diffusion_base(dataset_root, tmp_path):
