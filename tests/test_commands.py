@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -117,12 +118,16 @@ def test_unknown_command_suggests_one(capsys):
     assert "did you mean 'collect'" in capsys.readouterr().err
 
 
-def test_camera_collection_is_quiet(tmp_path, capfd):
-    """Recording a camera dataset prints the result, not the video encoder's banner or torchcodec's load error."""
-    root = tmp_path / "cam"
-    assert cli.main(["record-demos", f"--root={root}", "--episodes=1", "--scene.episode_length=5",
-                     "--scene.obs_type=pixels_agent_pos", "--scene.observation_height=24",
-                     "--scene.observation_width=32", "--collection.post_success_steps=0"]) == 0
-    printed = capfd.readouterr()
-    assert '"episodes": 1' in printed.out
-    assert "Svt[" not in printed.err and "torchcodec" not in printed.err and "Traceback" not in printed.err
+def test_camera_collection_is_quiet(tmp_path):
+    """Recording a camera dataset prints the result, not the video encoder's banner or torchcodec's load error (a
+    process of its own, as a user runs it: the encoder reads its log level once per process)."""
+    env = {k: v for k, v in os.environ.items() if k != "SVT_LOG"}
+    out = subprocess.run(
+        [str(Path(sys.executable).parent / "lerobot-dagger"), "record-demos", f"--root={tmp_path / 'cam'}",
+         "--episodes=1", "--scene.episode_length=5", "--scene.obs_type=pixels_agent_pos",
+         "--scene.observation_height=24", "--scene.observation_width=32", "--collection.post_success_steps=0"],
+        capture_output=True, text=True, env=env, timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert '"episodes": 1' in out.stdout
+    assert "Svt[" not in out.stderr and "torchcodec" not in out.stderr and "Traceback" not in out.stderr
