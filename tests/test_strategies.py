@@ -29,6 +29,8 @@ def test_beta_schedules():
         ({"schedule": "cosine"}, "schedule must be one of"),
         ({"schedule": "exponential", "decay": 0.0}, r"decay must be in \(0, 1\]"),
         ({"beta": 0.3, "beta_min": 0.5}, "beta_min must be in"),
+        ({"block": 0}, "block must be an integer >= 1, got 0"),
+        ({"block": 2.5}, "block must be an integer >= 1, got 2.5"),
     ],
 )
 def test_dagger_config_errors(kwargs, match):
@@ -46,6 +48,16 @@ def test_beta_mixing_fraction_and_labels():
     again = make_strategy(DAggerConfig(beta=0.3), 1)
     again.reset(np.random.default_rng(0))
     assert [again.decide(None, np.ones(14)).source for _ in range(4000)] == [d.source for d in decisions]
+
+
+def test_beta_mixing_in_blocks_flips_once_per_block():
+    strategy = make_strategy(DAggerConfig(beta=0.5, block=10), 1)
+    strategy.reset(np.random.default_rng(0))
+    sources = np.array([strategy.decide(np.zeros(14), np.ones(14)).source for _ in range(4000)]).reshape(400, 10)
+    assert np.all(sources == sources[:, :1])  # one source per block of 10 steps
+    assert abs(np.mean(sources[:, 0] == ControlSource.BETA_EXPERT) - 0.5) < 0.08
+    strategy.reset(np.random.default_rng(0))  # a new episode starts a new block
+    assert strategy.decide(None, np.ones(14)).source == sources[0, 0]
 
 
 def test_bc_is_pure_demonstration():

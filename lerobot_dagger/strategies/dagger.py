@@ -6,6 +6,11 @@ expert. β_r follows a schedule over corrective rounds r = 1, 2, ...:
 - constant:    β_r = beta
 - linear:      β_r = max(beta_min, beta - slope · (r - 1))
 - exponential: β_r = max(beta_min, beta · decay^(r - 1))
+
+`block` steps share one coin flip (1 = the paper's per-step mixture). A chunking policy executes `n_action_steps`
+of a chunk open loop, and the training view counts an expert run's chunk targets only until the learner's first
+step; with a block of the chunk's executed length the expert's turns are whole chunks (labels an open-loop chunk
+can follow) and the learner's turns are its own chunks, not single steps of them.
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ class DAggerConfig(StrategyConfig):
     decay: float = 0.5
     # floor of the decaying schedules
     beta_min: float = 0.0
+    # Control steps per coin flip (1 = per step; e.g. the policy's n_action_steps: whole chunks to either side).
+    block: int = 1
 
     def validate(self) -> None:
         require(0.0 <= self.beta <= 1.0, f"strategy.beta must be in [0, 1], got {self.beta}")
@@ -41,6 +48,8 @@ class DAggerConfig(StrategyConfig):
             0.0 <= self.beta_min <= self.beta,
             f"strategy.beta_min must be in [0, beta={self.beta}], got {self.beta_min}",
         )
+        require(isinstance(self.block, int) and not isinstance(self.block, bool) and self.block >= 1,
+                f"strategy.block must be an integer >= 1, got {self.block!r}")
 
     def beta_at(self, round_index: int) -> float:
         """β of corrective round `round_index` (≥ 1)."""
@@ -65,13 +74,19 @@ class DAggerStrategy(Strategy):
         super().__init__(config, round_index, gate)
         self.beta = config.beta_at(max(round_index, 1))
         self._rng = None
+        self._step = 0
+        self._current = _POLICY
 
     def reset(self, rng):
         self._rng = rng
+        self._step = 0
 
     def decide(self, policy_action, expert_action, signals=None):
-        # One draw per step, always, so the random stream does not depend on the outcome of earlier draws.
-        return _EXPERT if self._rng.random() < self.beta else _POLICY
+        # One draw per block, always, so the random stream does not depend on the outcome of earlier draws.
+        if self._step % self.config.block == 0:
+            self._current = _EXPERT if self._rng.random() < self.beta else _POLICY
+        self._step += 1
+        return self._current
 
     def episode_params(self) -> dict:
         return {**self.config.params(), "beta_round": self.beta}
