@@ -160,6 +160,16 @@ def encode_config(cfg: RunConfig) -> dict:
         return json.loads(json.dumps(draccus.encode(cfg), default=str))
 
 
+def saved_config(path: Path) -> dict:
+    """A run's `config.json` as this version reads it, encoded: fields added since the run was written take their
+    defaults (which keep the old behaviour), so they are no change; a file this version cannot parse (a field
+    since removed) is compared as written."""
+    try:
+        return encode_config(load_config(path))
+    except draccus.utils.DraccusException:
+        return json.loads(path.read_text())
+
+
 def save_config(cfg: RunConfig, path: Path) -> None:
     """Write `cfg` as JSON (enum fields of LeRobot's policy configs do not round-trip through YAML)."""
     with draccus.config_type("json"), open(path, "w") as f:
@@ -275,7 +285,7 @@ def run(cfg: RunConfig) -> Path:
     if out.exists() and any(out.iterdir()) and not cfg.resume:
         raise FileExistsError(f"{out} exists; pass --resume=true to continue it or choose another --output_dir")
     if cfg.resume and (out / "config.json").exists():
-        changes = config_changes(json.loads((out / "config.json").read_text()), encode_config(cfg))
+        changes = config_changes(saved_config(out / "config.json"), encode_config(cfg))
         if changes and not cfg.resume_force:
             raise ConfigError(f"--resume=true with a config that differs from {out / 'config.json'}: "
                               + "; ".join(changes) + ". Resume with the run's own config (`--config_path="

@@ -19,7 +19,15 @@ from lerobot_dagger.collection import collect_round, collection_seed
 from lerobot_dagger.config import CollectionSettings, EvalSettings, SceneSettings, TrainSettings
 from lerobot_dagger.errors import ConfigError, DatasetMismatchError
 from lerobot_dagger.evaluate import eval_seeds, evaluate
-from lerobot_dagger.loop import config_changes, encode_config, load_config, read_progress, run, save_config
+from lerobot_dagger.loop import (
+    config_changes,
+    encode_config,
+    load_config,
+    read_progress,
+    run,
+    save_config,
+    saved_config,
+)
 from lerobot_dagger.provenance import read_episode_table, round_table
 from lerobot_dagger.rerun_logging import LiveView
 from lerobot_dagger.strategies import HGDAggerConfig
@@ -100,6 +108,20 @@ def test_resume_with_a_changed_config_is_refused_before_anything_is_written(tiny
     assert config_changes(old, allowed) == []
     assert "strategy.type: 'dagger' → 'hg_dagger'" in config_changes(
         old, encode_config(tiny_run_config(tiny_run, strategy=HGDAggerConfig())))
+
+
+def test_a_run_written_before_a_field_existed_resumes(tiny_run, tmp_path):
+    """A field added to the code since the run's config.json was written takes its default there: no change."""
+    old = json.loads((tiny_run / "config.json").read_text())
+    del old["strategy"]["block"]  # as a run of the version before `--strategy.block` wrote it
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(old))
+    same = encode_config(tiny_run_config(tiny_run, resume=True))
+    assert config_changes(saved_config(path), same) == []
+    assert config_changes(old, same) == ["strategy.block: '<unset>' → 1"]  # what the raw file alone would say
+    old["strategy"]["removed_field"] = 1  # a field this version no longer has: compared as written
+    path.write_text(json.dumps(old))
+    assert "strategy.removed_field: 1 → '<unset>'" in config_changes(saved_config(path), same)
 
 
 def test_a_checkpoint_of_another_task_is_refused_naming_both_feature_sets(tiny_run):
