@@ -37,6 +37,9 @@ strategy:
   beta: 0.5
   schedule: linear
   slope: 0.25
+  # One coin flip per executed chunk (n_action_steps): per-step mixing leaves a chunk ~2 valid targets of 20 and
+  # pulled β-DAgger below its round-0 policy (README, "β-DAgger's decline").
+  block: 10
 train:
   steps: 600
   batch_size: 32

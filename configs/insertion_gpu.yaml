@@ -30,4 +30,4 @@ train:
   num_workers: 4
   mode: finetune
   view:
-    mode: weighted
+    mode: labels

@@ -57,7 +57,7 @@ train:
     decay_lr: 1.0e-05
   round_steps: 1500
   log_freq: 200
+  # Every expert label once, uniformly (HG-DAgger's aggregate): the weighted view's onset oversampling grows with
+  # the aggregate and pulled later rounds below earlier ones (README, "HG-DAgger's fallback").
   view:
-    mode: weighted
-    onset_weight: 4.0
-    onset_window: 10
+    mode: labels
