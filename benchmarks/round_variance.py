@@ -18,6 +18,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -66,9 +67,11 @@ def main() -> None:
             if (str(args.run), args.round, seed, view) in done:
                 continue
             settings = dataclasses.replace(cfg.train, view=dataclasses.replace(cfg.train.view, mode=view))
+            train_dir = args.out / f"{args.run.name}_r{args.round}_{view}_s{seed}"
+            if train_dir.exists():  # an unfinished training (killed): start it again
+                shutil.rmtree(train_dir)
             t0 = time.perf_counter()
-            result = train_policy(args.run / "dataset", policy=cfg.policy, settings=settings,
-                                  output_dir=args.out / f"{args.run.name}_r{args.round}_{view}_s{seed}",
+            result = train_policy(args.run / "dataset", policy=cfg.policy, settings=settings, output_dir=train_dir,
                                   rounds=list(range(args.round + 1)), init_from=checkpoints[str(args.round - 1)],
                                   seed=seed, repo_id=f"local/{args.run.name}")
             train_seconds = time.perf_counter() - t0
@@ -84,8 +87,8 @@ def main() -> None:
     print(f"{'view':<10}{'seed':>6}{'success':>10}{'95% CI':>16}{'train s':>9}")
     for r in sorted((r for r in rows if r["round"] == args.round and r["run"] == str(args.run)),
                     key=lambda r: (r["view"], r["seed"])):
-        print(f"{r['view']:<10}{r['seed']:>6}{r['success_rate']:>10.3f}"
-              f"{'[%.2f, %.2f]' % (r['success_ci_low'], r['success_ci_high']):>16}{r['train_seconds']:>9}")
+        ci = f"[{r['success_ci_low']:.2f}, {r['success_ci_high']:.2f}]"
+        print(f"{r['view']:<10}{r['seed']:>6}{r['success_rate']:>10.3f}{ci:>16}{r['train_seconds'] or '-':>9}")
 
 
 if __name__ == "__main__":
