@@ -5,7 +5,7 @@ dataset); rounds 1..K roll out the current policy under the strategy (`bc` recor
 baseline at an equal label budget). All rounds go into
 one LeRobotDataset (`output_dir/dataset`, round index per episode); each round trains on rounds 0..r, fine-tuned
 from round r-1's checkpoint or from scratch, or trains a residual head on a frozen round-0 base
-(`--train.mode`, `_round_training`), and is evaluated on held-out seeds (the same seeds every round).
+(`--train.mode`, `round_training`), and is evaluated on held-out seeds (the same seeds every round).
 
 The config composes the stage settings of `config`: `scene`, `collection`, `train`, `eval`.
 
@@ -204,7 +204,7 @@ def _completed_metrics(metrics_path: Path, progress: dict) -> tuple[int, float]:
     return last.get("cumulative_expert_labels", 0), last.get("cumulative_expert_cost", 0.0)
 
 
-def _round_training(cfg: RunConfig, r: int, checkpoint: str | None, base: str | None) -> dict:
+def round_training(cfg: RunConfig, r: int, checkpoint: str | None, base: str | None) -> dict:
     """`train_policy`'s policy, settings, rounds and warm start for round `r` under `cfg.train.mode`.
 
     finetune: rounds 0..r from round r-1's weights (`round_steps`); retrain: rounds 0..r from scratch; residual:
@@ -245,7 +245,7 @@ def _run_round(cfg: RunConfig, out: Path, r: int, checkpoint: str | None, gate: 
     t0 = time.perf_counter()
     result = train_policy(
         out / "dataset", repo_id=f"local/{out.name}", output_dir=train_dir, seed=cfg.seed,
-        **_round_training(cfg, r, checkpoint, base),
+        **round_training(cfg, r, checkpoint, base),
     )
     train_seconds = time.perf_counter() - t0
     checkpoint = str(result.checkpoint_dir)

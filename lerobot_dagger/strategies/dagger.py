@@ -48,7 +48,7 @@ class DAggerConfig(StrategyConfig):
             0.0 <= self.beta_min <= self.beta,
             f"strategy.beta_min must be in [0, beta={self.beta}], got {self.beta_min}",
         )
-        require(isinstance(self.block, int) and not isinstance(self.block, bool) and self.block >= 1,
+        require(isinstance(self.block, int) and self.block >= 1,
                 f"strategy.block must be an integer >= 1, got {self.block!r}")
 
     def beta_at(self, round_index: int) -> float:
@@ -75,7 +75,7 @@ class DAggerStrategy(Strategy):
         self.beta = config.beta_at(max(round_index, 1))
         self._rng = None
         self._step = 0
-        self._current = _POLICY
+        self._current = None  # the block's decision, drawn at its first step
 
     def reset(self, rng):
         self._rng = rng
