@@ -15,22 +15,23 @@ What it measures, per task (real physics, no rendering, one process):
      approached along a smooth cosine ramp from the previous one; gripper waypoints uniform in [0, 1]);
    - "early_noise": k ~ U{50..100} (1-2 s) from the first step, white noise N(0, 0.1 rad) on the expert's own
      actions.
-   A handed-over state counts as unrecoverable, decided from that state alone, when an object is off
-   the table or out of both arms' reach (centre outside x ∈ [-0.3, 0.3], y ∈ [0.25, 0.75], or below the
-   table top), the perturbation made the physics unstable, or it drove the physics into a state no rigid
-   robot can be in: an arm link sunk more than half-way (TABLE_SINK m) into the 3 cm table slab (MuJoCo's
-   soft contacts let full-force position targets push wrists and fingers into and through the slab; past
-   its middle the contact pushes the link on through rather than back out, and an arm hooked through the
-   table has no physical way out), or a finger slide more than SLIDE_VIOLATION m outside its joint range
-   (a finger pinned in the table, the joint limit violated). It counts as "already solved" when the task
-   was already successful at hand-over. Recovery success is over the recoverable, unsolved states; the
-   expert's success from the physically impossible states is printed separately for reference.
+   A handed-over state counts as unrecoverable, decided from that state alone, when an object is off the table or
+   out of both arms' reach (centre outside x ∈ [-0.3, 0.3], y ∈ [0.25, 0.75], or below the table top), or still
+   flying or falling there (faster than FLIGHT_SPEED) and comes to rest out of reach (physics run on from a copy of
+   the state with the arms holding their last command), the perturbation made the physics unstable, or it drove the
+   physics into a state no rigid robot can be in: an arm link sunk more than half-way (TABLE_SINK m) into the 3 cm
+   table slab (MuJoCo's soft contacts let full-force position targets push wrists and fingers into and through the
+   slab; past its middle the contact pushes the link on through rather than back out, and an arm hooked through the
+   table has no physical way out), or a finger slide more than SLIDE_VIOLATION m outside its joint range (a finger
+   pinned in the table, the joint limit violated). It counts as "already solved" when the task was already
+   successful at hand-over. Recovery success is over the recoverable, unsolved states; the expert's success from the
+   physically impossible states is printed separately for reference.
 3. Label cost: wall time of every `expert.act(state)` call of part 1 (p50 / p95, ms).
 4. Action space: every expert action of parts 1 and 2 is checked against `env.unwrapped.action_space`.
 
 Usage:
     MUJOCO_GL=egl python benchmarks/expert_quality.py [--seeds 200] [--tasks transfer_cube insertion] \
-        [--families noisy_expert random_targets early_noise] [--grasp-hysteresis]
+        [--families noisy_expert random_targets early_noise] [--grasp-hysteresis] [--break-friction]
 """
 
 from __future__ import annotations
@@ -53,6 +54,11 @@ RANDOM_TARGET_PERIOD = 25
 #: violation, beyond which a handed-over state is physically impossible (see the module docstring).
 TABLE_SINK = 0.015
 SLIDE_VIOLATION = 0.01
+#: An object faster than FLIGHT_SPEED (m/s) at hand-over is still flying or falling (thrown by the perturbation):
+#: whether it is in reach is decided where it comes to rest, SETTLE_STEPS control steps later with the arms
+#: holding their last command (a copy of the physics; the episode itself is not touched).
+FLIGHT_SPEED = 0.1
+SETTLE_STEPS = 50
 
 
 def start_action() -> np.ndarray:
@@ -90,6 +96,21 @@ def objects_reachable(qpos: np.ndarray, n_objects: int) -> bool:
     return True
 
 
+def settled_qpos(env) -> np.ndarray | None:
+    """qpos where thrown objects come to rest (see FLIGHT_SPEED), from a copy of the physics; None when no object
+    is faster than FLIGHT_SPEED."""
+    u = env.unwrapped
+    n_objects = u.task.env_state_dim // 7
+    # Each object's free joint: 3 linear then 3 angular dofs, after the 16 arm dofs.
+    speeds = [np.linalg.norm(u.data.qvel[16 + 6 * i : 19 + 6 * i]) for i in range(n_objects)]
+    if max(speeds) <= FLIGHT_SPEED:
+        return None
+    data = mujoco.MjData(u.model)
+    mujoco.mj_copyData(data, u.model, u.data)
+    mujoco.mj_step(u.model, data, SETTLE_STEPS * u.n_substeps)
+    return data.qpos.copy()
+
+
 def physically_impossible(model, data) -> bool:
     """Whether an arm link is sunk deeper than TABLE_SINK into the table, or a finger slide is further than
     SLIDE_VIOLATION outside its joint range (see the module docstring)."""
@@ -109,7 +130,7 @@ def physically_impossible(model, data) -> bool:
 
 def perturb(env, expert, seed: int, family: str) -> tuple[str, int]:
     """Run the perturbing policy of `family`; returns (outcome, steps), outcome in {'ok', 'solved', 'unstable',
-    'out_of_reach', 'impossible'} (the last three: unrecoverable)."""
+    'out_of_reach', 'thrown', 'impossible'} (the last four: unrecoverable)."""
     u = env.unwrapped
     rng = np.random.default_rng(seed)
     (lo_steps, hi_steps), noise_std = FAMILIES[family]
@@ -135,6 +156,9 @@ def perturb(env, expert, seed: int, family: str) -> tuple[str, int]:
     n_objects = u.task.env_state_dim // 7  # one free-joint pose (7 values) per object
     if not objects_reachable(u.data.qpos, n_objects):
         return "out_of_reach", steps
+    rest = settled_qpos(env)
+    if rest is not None and not objects_reachable(rest, n_objects):
+        return "thrown", steps
     if physically_impossible(u.model, u.data):
         return "impossible", steps
     if info["is_success"]:
@@ -144,7 +168,7 @@ def perturb(env, expert, seed: int, family: str) -> tuple[str, int]:
 
 def recovery(env, expert, seeds, family: str) -> dict:
     """Perturb then hand over to the expert on every seed; counts of outcomes and recoveries."""
-    out = {"outcomes": dict.fromkeys(("ok", "solved", "unstable", "out_of_reach", "impossible"), 0),
+    out = {"outcomes": dict.fromkeys(("ok", "solved", "unstable", "out_of_reach", "thrown", "impossible"), 0),
            "recovered": 0, "recovered_in_episode": 0, "impossible_recovered": 0, "failed": [], "outside": 0}
     for s in tqdm(seeds, desc=f"recovery ({family})", leave=False):
         env.reset(seed=s)
@@ -167,11 +191,12 @@ def recovery(env, expert, seeds, family: str) -> dict:
 def report(family: str, r: dict, n: int) -> None:
     o = r["outcomes"]
     rec_n = o["ok"]
-    unrecoverable = o["unstable"] + o["out_of_reach"] + o["impossible"]
+    unrecoverable = o["unstable"] + o["out_of_reach"] + o["thrown"] + o["impossible"]
     pct = 100 * r["recovered"] / max(rec_n, 1)
     print(f"  recovery ({family}): {r['recovered']}/{rec_n} = {pct:.1f}% of recoverable states with a fresh "
           f"{EPISODE_LENGTH}-step budget, {r['recovered_in_episode']}/{rec_n} within the original episode; "
           f"unrecoverable {unrecoverable}/{n} (unstable {o['unstable']}, object out of reach {o['out_of_reach']}, "
+          f"thrown out of reach {o['thrown']}, "
           f"arm in the table / finger off its range {o['impossible']}), already solved {o['solved']}/{n}; "
           f"failed seeds: {r['failed']}; from the impossible states anyway: {r['impossible_recovered']}/"
           f"{o['impossible']}")
@@ -184,6 +209,7 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     parser.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES))
     parser.add_argument("--grasp-hysteresis", action="store_true", help="the expert option of the insertion preset")
+    parser.add_argument("--break-friction", action="store_true", help="the expert option of the transfer-cube preset")
     args = parser.parse_args()
     seeds = range(args.seed0, args.seed0 + args.seeds)
 
@@ -191,7 +217,7 @@ def main() -> None:
     print()
     for task in args.tasks:
         env = make_env(task)
-        expert = make_expert(task, grasp_hysteresis=args.grasp_hysteresis)
+        expert = make_expert(task, grasp_hysteresis=args.grasp_hysteresis, break_friction=args.break_friction)
         times: list[float] = []
         outside = 0
         reset_ok = []
@@ -206,7 +232,8 @@ def main() -> None:
         n = len(seeds)
         ms = 1000 * np.asarray(times)
         failed_reset = [s for s, ok in zip(seeds, reset_ok, strict=True) if not ok]
-        print(f"== {task} ({n} seeds from {args.seed0}, grasp_hysteresis={args.grasp_hysteresis})")
+        print(f"== {task} ({n} seeds from {args.seed0}, grasp_hysteresis={args.grasp_hysteresis}, "
+              f"break_friction={args.break_friction})")
         print(f"  success from reset: {sum(reset_ok)}/{n} = {100 * np.mean(reset_ok):.1f}%; failed seeds: "
               f"{failed_reset}")
         for family, r in results.items():
