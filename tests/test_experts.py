@@ -245,6 +245,21 @@ def test_stalled_ik_goes_home_and_recovers():
     env.close()
 
 
+def test_a_task_motion_pointing_home_is_not_sent_home():
+    """Insertion seed 184 from reset: at step 93 the right arm approaches the socket with the peg while its joints
+    happen to move towards the start pose at ~1 rad/s; HOME's momentum rule (meant for HOME's own 5-13 rad/s moves)
+    once sent it HOME there and the peg fell. No arm goes HOME on this episode now, and the peg goes in."""
+    env = make_env("insertion")
+    expert = make_expert("insertion", grasp_hysteresis=True)
+    u = env.unwrapped
+    env.reset(seed=184)
+    phases = []
+    success, _, _ = _run(env, expert, state_fn=lambda t, a: phases.append(expert.phase(u.get_state())) or a)
+    assert ArmPhase.HOME not in {p for both in phases for p in both}
+    assert success, "insertion seed 184 not solved from reset"
+    env.close()
+
+
 def _random_joint_targets(env, seed, fraction=0.3, period=25):
     """A bad policy, exactly as benchmarks/expert_quality.py's odd seeds: 50-150 steps of smooth random joint
     waypoints near the start pose."""
