@@ -59,8 +59,8 @@ STALL_TOL = 0.005
 #: A HOME move, once started, continues (Markov: read from the joint velocity) while the arm moves towards the
 #: start pose faster than HOME_MOMENTUM rad/s, with cos > HOME_ALIGN between velocity and the way home, and is
 #: still more than HOME_DONE rad (joint-space norm) from it; so a stalled IK posture is left for the start pose
-#: rather than re-entered. HOME's own joint steps move an arm home at 5-13 rad/s, task motions at up to ~3: at 0.8
-#: an approach whose joints happened to point home was sent HOME with the peg in hand and dropped it.
+#: rather than re-entered. HOME's own joint steps move an arm home at 5-13 rad/s, task motions mostly below 3: at
+#: 0.8 an approach whose joints happened to point home was sent HOME with the peg in hand and dropped it.
 HOME_MOMENTUM = 4.0
 HOME_ALIGN = 0.9
 HOME_DONE = 0.3
