@@ -96,11 +96,10 @@ def objects_reachable(qpos: np.ndarray, n_objects: int) -> bool:
     return True
 
 
-def settled_qpos(env) -> np.ndarray | None:
-    """qpos where thrown objects come to rest (see FLIGHT_SPEED), from a copy of the physics; None when no object
-    is faster than FLIGHT_SPEED."""
+def settled_qpos(env, n_objects: int) -> np.ndarray | None:
+    """qpos where thrown objects come to rest (see FLIGHT_SPEED), from a copy of the physics; None when none of the
+    `n_objects` objects is faster than FLIGHT_SPEED."""
     u = env.unwrapped
-    n_objects = u.task.env_state_dim // 7
     # Each object's free joint: 3 linear then 3 angular dofs, after the 16 arm dofs.
     speeds = [np.linalg.norm(u.data.qvel[16 + 6 * i : 19 + 6 * i]) for i in range(n_objects)]
     if max(speeds) <= FLIGHT_SPEED:
@@ -156,7 +155,7 @@ def perturb(env, expert, seed: int, family: str) -> tuple[str, int]:
     n_objects = u.task.env_state_dim // 7  # one free-joint pose (7 values) per object
     if not objects_reachable(u.data.qpos, n_objects):
         return "out_of_reach", steps
-    rest = settled_qpos(env)
+    rest = settled_qpos(env, n_objects)
     if rest is not None and not objects_reachable(rest, n_objects):
         return "thrown", steps
     if physically_impossible(u.model, u.data):
