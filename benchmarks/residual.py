@@ -13,7 +13,8 @@ What it does (nothing else):
      base re-planning every `residual.n_action_steps` steps (the composite's rate, so a gain from re-planning alone
      shows), and the three arms;
   5. measures the residual's inference overhead: p50 ms of a composite chunk (base + head) against the base's
-     own chunk on the same observations (`--overhead-calls` each, 1 torch thread).
+     own chunk on the same observations, the two called alternately (`--overhead-calls` observations, 3 passes,
+     1 torch thread).
 
 Writes `<out>/residual_<N>.jsonl` (one row per policy; rows already there are reused) and `<out>/residual_<N>.png`.
 
@@ -64,19 +65,11 @@ def replanning_copy(checkpoint: str, n_action_steps: int, path: Path) -> str:
     return str(path)
 
 
-def chunk_ms(runner, frames: list[dict], calls: int) -> float:
-    """p50 wall ms of one chunk prediction (`PolicyRunner.first_actions`: preprocess, the whole chunk, postprocess)
-    over `calls` frames."""
-    times = []
-    for i in range(calls):
-        t0 = time.perf_counter()
-        runner.first_actions(frames[i % len(frames)])
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
-
-
-def overhead(base: str, residual: str, dataset: Path, calls: int) -> dict:
-    """The residual's inference cost per chunk against its base's, on `calls` observations of `dataset`."""
+def overhead(base: str, residual: str, dataset: Path, calls: int, passes: int = 3) -> dict:
+    """The residual's inference cost per chunk against its base's, on `calls` observations of `dataset`: p50 wall ms
+    of one chunk prediction (`PolicyRunner.first_actions`: preprocess, the whole chunk, postprocess), the two
+    policies called alternately on each observation (side by side, so drifts of the machine's speed cancel in the
+    ratio), `passes` times over the observations."""
     import numpy as np
     import pandas as pd
 
@@ -86,12 +79,17 @@ def overhead(base: str, residual: str, dataset: Path, calls: int) -> dict:
     data = pd.concat(pd.read_parquet(p) for p in sorted((dataset / "data").rglob("*.parquet")))
     keys = [k for k in runners["base"].input_keys if k in data.columns]
     rows = data.sample(n=min(calls, len(data)), random_state=0)
-    frames = [{k: np.asarray(r[k], dtype=np.float32)[None] for k in keys} for _, r in rows.iterrows()]
-    for runner in runners.values():
-        chunk_ms(runner, frames, 10)  # warm-up
-    ms = {name: chunk_ms(runner, frames, calls) for name, runner in runners.items()}
+    frames = [{k: np.array(r[k], dtype=np.float32)[None] for k in keys} for _, r in rows.iterrows()]
+    times = {name: [] for name in runners}
+    for i in range(10 + passes * len(frames)):  # the first 10 calls warm up
+        for name, runner in runners.items():
+            t0 = time.perf_counter()
+            runner.first_actions(frames[i % len(frames)])
+            if i >= 10:
+                times[name].append((time.perf_counter() - t0) * 1e3)
+    ms = {name: statistics.median(t) for name, t in times.items()}
     return {"base_chunk_ms": round(ms["base"], 3), "residual_chunk_ms": round(ms["residual"], 3),
-            "overhead_fraction": round(ms["residual"] / ms["base"] - 1.0, 4)}
+            "overhead_fraction": round(ms["residual"] / ms["base"] - 1.0, 4), "calls": len(times["base"])}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -32,7 +32,23 @@ from lerobot_dagger.policies.residual.configuration_residual import ResidualConf
 from lerobot_dagger.schema import INTERVENTION, OBS_EFFORT
 
 
-def residual_mlp(in_dim: int, hidden: list[int], out_dim: int, dropout: float) -> nn.Sequential:
+class ResidualMLP(nn.Sequential):
+    """Linear / GELU / Dropout layers applied through their functional forms: the same parameters and state dict as
+    the `nn.Sequential` of those modules, without the per-module call overhead (about half of a small head's
+    inference time on CPU, where the head runs once per composite chunk)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        for layer in self:
+            if isinstance(layer, nn.Linear):
+                x = nn.functional.linear(x, layer.weight, layer.bias)
+            elif isinstance(layer, nn.GELU):
+                x = nn.functional.gelu(x)
+            else:
+                x = nn.functional.dropout(x, layer.p, self.training)
+        return x
+
+
+def residual_mlp(in_dim: int, hidden: list[int], out_dim: int, dropout: float) -> ResidualMLP:
     """MLP with GELU and dropout after every hidden layer; the output layer starts at zero (composite = base)."""
     layers, width = [], in_dim
     for h in hidden:
@@ -41,7 +57,7 @@ def residual_mlp(in_dim: int, hidden: list[int], out_dim: int, dropout: float) -
     out = nn.Linear(width, out_dim)
     nn.init.zeros_(out.weight)
     nn.init.zeros_(out.bias)
-    return nn.Sequential(*layers, out)
+    return ResidualMLP(*layers, out)
 
 
 def residual_targets(action: Tensor, base: Tensor, corrected: Tensor | None) -> Tensor:
@@ -126,22 +142,24 @@ class ResidualPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------------------------------------- model
     @torch.no_grad()
     def base_chunk(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
-        """The base's raw action chunk (B, base chunk length, A) and its normalized observation batch.
+        """The base's first `horizon` raw actions (B, horizon, A) and its normalized observation batch.
 
         `batch`: raw observations as the base takes them ((B, D), or (B, n_obs_steps, D) for a diffusion base).
         """
         device = self.action_std.device
         observations = {k: v for k, v in batch.items() if k.startswith("observation.")}
-        self.base.reset()  # a diffusion base then predicts from the batch, not from its own queues
+        if self.base_n_obs_steps > 1:
+            self.base.reset()  # a diffusion base then predicts from the batch, not from its own queues
         normalized = self.base_preprocessor(observations)
-        chunk = self.base_postprocessor(self.base.predict_action_chunk(normalized))
+        chunk = self.base_postprocessor(self.base.predict_action_chunk(normalized)[:, : self.config.horizon])
         return chunk.to(device), normalized
 
     def residual(self, normalized: dict[str, Tensor], base_chunk: Tensor, effort: Tensor | None = None) -> Tensor:
         """(B, horizon, A) residual in raw action units, soft-capped at ±`max_residual`.
 
         `normalized`: the base preprocessor's output (the base's inputs, normalized by its stats); `base_chunk`:
-        (B, >= horizon, A) raw base actions; `effort`: the raw `observation.effort` (needed with `use_effort`).
+        (B, >= horizon, A) raw base actions (its first `horizon` are read); `effort`: the raw `observation.effort`
+        (needed with `use_effort`).
         """
         cfg = self.config
         device = self.action_std.device
@@ -157,7 +175,6 @@ class ResidualPolicy(PreTrainedPolicy):
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         cfg = self.config
         base, normalized = self.base_chunk(batch)
-        base = base[:, : cfg.horizon]
         pred = self.residual(normalized, base, batch.get(OBS_EFFORT))
         corrected = None
         if cfg.corrections_only:
@@ -182,7 +199,6 @@ class ResidualPolicy(PreTrainedPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """(B, horizon, A) composite actions (raw units): the base's first `horizon` actions plus the residual."""
         base, normalized = self.base_chunk(batch)
-        base = base[:, : self.config.horizon]
         return base + self.residual(normalized, base, batch.get(OBS_EFFORT))
 
     @torch.no_grad()
