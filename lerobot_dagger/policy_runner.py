@@ -23,15 +23,15 @@ class PolicyRunner:
 
     def __init__(self, checkpoint: str | Path, device: str = "cpu"):
         import torch
-        from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
         import lerobot_dagger.policies  # noqa: F401  (checkpoints of the plugin's own policy types load too)
+        from lerobot_dagger.lerobot_compat.policy_config import load_policy_config
 
         path = resolve_checkpoint(checkpoint)
         self.path = path
         self._torch = torch
-        config = PreTrainedConfig.from_pretrained(path)
+        config = load_policy_config(path)
         config.device = device
         config.pretrained_path = path
         self.policy = get_policy_class(config.type).from_pretrained(path, config=config)

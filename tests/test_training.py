@@ -316,3 +316,30 @@ def test_relative_checkpoint_anchors_each_chunk_at_its_first_state(dataset_root,
             settings=TrainSettings(steps=1, batch_size=8, relative_actions=True),
             init_from=absolute.checkpoint_dir,
         )
+
+
+def test_a_saved_policy_config_loads_as_lerobot_parses_it_without_a_stray_temporary_file(tmp_path, monkeypatch):
+    """`load_policy_config` gives what `PreTrainedConfig.from_pretrained` gives for a local checkpoint, and leaves
+    the temporary folder as it found it (LeRobot 0.6.1's own leaves one `tmp*.json` per load)."""
+    import tempfile
+
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.act.configuration_act import ACTConfig
+
+    from lerobot_dagger.lerobot_compat.policy_config import load_policy_config
+
+    saved = ACTConfig(dim_model=32, chunk_size=7, n_action_steps=3, pretrained_backbone_weights=None, device="cpu",
+                      push_to_hub=False)
+    (tmp_path / "model").mkdir()
+    saved._save_pretrained(tmp_path / "model")
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    loaded = load_policy_config(tmp_path / "model")
+    assert list(scratch.iterdir()) == []
+    reference = PreTrainedConfig.from_pretrained(tmp_path / "model")
+    assert len(list(scratch.iterdir())) == 1  # what the stock path leaves behind, so the check above can fail
+    assert type(loaded) is ACTConfig and loaded == reference
+    assert (loaded.dim_model, loaded.chunk_size, loaded.n_action_steps) == (32, 7, 3)
+    with pytest.raises(FileNotFoundError, match="config.json not found"):
+        load_policy_config(tmp_path)

@@ -8,7 +8,10 @@ this package checks it and refuses any other with a message saying what to insta
 * `writer`: the direct episode writer (LeRobot's `save_episode` files without its per-episode HF `Dataset`),
   writer rotation, the `embed_images` shortcut, LeRobot's JSON layout;
 * `trainer`: the hooks into `lerobot.scripts.lerobot_train` (dataset view, sampler, loss, processors);
-* `dataset_fixes`: repairs after LeRobot's `aggregate_datasets` / `delete_episodes` (meta pointers, NaN → null).
+* `dataset_fixes`: repairs after LeRobot's `aggregate_datasets` / `delete_episodes` (meta pointers, NaN → null);
+* `sampling`: stochastic action chunks (ACT's dropout active, diffusion's sampling) for doubt estimates;
+* `policy_config`: a saved policy's config parsed as `PreTrainedConfig.from_pretrained` does, without its stray
+  temporary file.
 """
 
 from __future__ import annotations

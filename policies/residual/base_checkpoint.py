@@ -82,10 +82,11 @@ class Base:
 
 def load_base(path: str | Path, device: str) -> Base:
     """The base policy and its processors exactly as saved (its own normalization stats, not the residual's data)."""
-    from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-    config = PreTrainedConfig.from_pretrained(path)
+    from lerobot_dagger.lerobot_compat.policy_config import load_policy_config
+
+    config = load_policy_config(path)
     config.device = device
     policy = get_policy_class(config.type).from_pretrained(path, config=config)
     policy.eval()
