@@ -29,10 +29,8 @@ import argparse
 import json
 from pathlib import Path
 
-import draccus
-
 from lerobot_dagger.loop import load_config, run
-from lerobot_dagger.strategies import StrategyConfig
+from lerobot_dagger.strategies import strategy_from_spec
 
 
 def main() -> None:
@@ -70,12 +68,9 @@ def main() -> None:
 
     metrics, configs = [], []
     for spec in args.strategies:
-        strategy, _, options = spec.partition(":")
         out = args.out / spec.replace(":", "-").replace(",", "-")
         cfg = load_config(args.config_path, [f"--output_dir={out}", *args.overrides])
-        if cfg.strategy.type != strategy or options:  # the preset's fields belong to its own type: class defaults
-            cfg.strategy = draccus.parse(StrategyConfig.get_choice_class(strategy), config_path=None,
-                                         args=[f"--{kv}" for kv in options.split(",") if kv])
+        cfg.strategy = strategy_from_spec(spec, cfg.strategy)
         cfg.resume = out.exists()
         run(cfg)
         metrics.append(out / "metrics.jsonl")

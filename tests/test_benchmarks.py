@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 from fixtures import tiny_run_config
@@ -21,6 +22,7 @@ BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 def _script(name: str):
     spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses of the script resolve their annotations through it
     spec.loader.exec_module(module)
     return module
 
@@ -87,3 +89,74 @@ def test_expert_quality_counts_an_object_thrown_out_of_reach_as_unrecoverable():
     env.reset(seed=68)  # a socket knocked aside but at rest: recoverable
     assert quality.perturb(env, expert, 68, "early_noise") == ("ok", 74)
     env.close()
+
+
+def _tiny_study(tmp_path: Path, **fields) -> Path:
+    preset = tmp_path / "tiny.json"
+    save_config(tiny_run_config(None, scene=SceneSettings(episode_length=12), eval_episodes=1,
+                                train=TrainSettings(steps=2, round_steps=2, batch_size=4, log_freq=1)), preset)
+    study = {"output_dir": str(tmp_path / "study"), "tasks": {"transfer_cube": str(preset)},
+             "arms": [{"name": "bc", "strategy": "bc"},
+                      {"name": "hg", "strategy": "hg_dagger:threshold=0.2,min_takeover_steps=2"}],
+             "seeds": [4], "reeval_episodes": 2, "parallel": 1, "executor": "local"} | fields
+    path = tmp_path / "study.json"
+    path.write_text(json.dumps(study))
+    return path
+
+
+def test_study_config_refuses_unknown_tasks_strategies_and_mismatched_presets(tmp_path):
+    import pytest
+
+    from lerobot_dagger.errors import ConfigError
+
+    study = _script("study")
+    good = json.loads(_tiny_study(tmp_path).read_text())
+    cases = [({"tasks": {"stacking": good["tasks"]["transfer_cube"]}}, "Unknown task 'stacking' in study.tasks"),
+             ({"tasks": {"insertion": good["tasks"]["transfer_cube"]}},
+              "is a 'transfer_cube' preset; expected 'insertion'"),
+             ({"arms": [{"name": "x", "strategy": "dagger2"}]}, "Unknown strategy 'dagger2'"),
+             ({"arms": [{"name": "x", "strategy": "bc"}, {"name": "x", "strategy": "hg_dagger"}]}, "expected unique"),
+             ({"seeds": [1, 1]}, r"study.seeds=\[1, 1\] is invalid"),
+             ({"executor": "ray"}, "study.executor='ray' is invalid")]
+    for i, (bad, message) in enumerate(cases):
+        path = tmp_path / f"bad{i}.json"
+        path.write_text(json.dumps(good | bad))
+        with pytest.raises(ConfigError, match=message):
+            study.load_study(path).validate()
+        assert not (tmp_path / "study").exists()  # refused before anything is written
+
+
+def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_finished_jobs(tmp_path, capsys):
+    """The local executor runs each job as a process; a study killed after its first job continues with the
+    second only, and its CSV, plot and table come from the same rows."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    config = _tiny_study(tmp_path)
+    proc = subprocess.Popen([sys.executable, str(BENCHMARKS / "study.py"), "--config", str(config)],
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    first = tmp_path / "study/runs/transfer_cube/bc/seed4/job.json"
+    deadline = time.monotonic() + 240
+    while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert first.exists(), f"the first job did not finish (study exit code {proc.poll()})"
+    os.killpg(proc.pid, signal.SIGKILL)  # the study and the job process it runs now
+    proc.wait()
+    finished = first.stat().st_mtime_ns
+
+    readme = tmp_path / "README.md"
+    readme.write_text("intro\n<!-- study-table:start -->\nold\n<!-- study-table:end -->\nrest\n")
+    study = _script("study")
+    assert study.main(["--config", str(config), "--readme", str(readme)]) == 0
+    assert "1 finished on disk, 1 to run" in capsys.readouterr().out
+    assert first.stat().st_mtime_ns == finished  # not run again
+    rows = study.read_csv(tmp_path / "study/study.csv")
+    assert [(r["arm"], r["round"]) for r in rows] == [("bc", 0), ("bc", 1), ("hg", 0), ("hg", 1)]
+    assert all(r["seed"] == 4 and r["n_eval_episodes"] == 2 for r in rows)
+    assert rows[1]["expert_labels"] > rows[0]["expert_labels"] == rows[2]["expert_labels"]  # round 0: the same demos
+    table = (tmp_path / "study/study.md").read_text()
+    assert table == study.study_table(rows) and table in readme.read_text() and "old" not in readme.read_text()
+    assert readme.read_text().startswith("intro\n") and readme.read_text().endswith("rest\n")
+    assert (tmp_path / "study/study_transfer_cube.png").stat().st_size > 0

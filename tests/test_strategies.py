@@ -173,3 +173,14 @@ def test_dart_demo_episode_records_clean_labels_and_noisy_execution():
     offset = np.stack([f["executed_action"] for f in frames]).astype(np.float64) - action
     assert np.all(offset[:, [6, 13]] == 0) and 0.01 < offset[:, ARM_JOINT_DIMS].std() < 0.03
     assert np.array_equal(action, np.stack([f["action"] for f in again]))  # same seed, same episode
+
+
+def test_a_strategy_spec_keeps_the_presets_own_config_or_gives_the_types_defaults_with_its_options():
+    from lerobot_dagger.strategies import strategy_from_spec
+
+    preset = HGDAggerConfig(threshold=0.3, window=3)
+    assert strategy_from_spec("hg_dagger", preset) is preset
+    assert strategy_from_spec("hg_dagger:window=5", preset) == HGDAggerConfig(window=5)
+    assert strategy_from_spec("dagger:beta=0.25,block=10", preset) == DAggerConfig(beta=0.25, block=10)
+    with pytest.raises(ConfigError, match="Unknown strategy 'hgdagger' in 'hgdagger:window=5'; expected one of"):
+        strategy_from_spec("hgdagger:window=5")

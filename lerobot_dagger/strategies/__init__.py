@@ -7,6 +7,7 @@ from lerobot_dagger.strategies.base import (
     StrategyConfig,
     make_strategy,
     register_strategy,
+    strategy_from_spec,
 )
 from lerobot_dagger.strategies.bc import BCConfig
 from lerobot_dagger.strategies.dagger import DAggerConfig
@@ -39,4 +40,5 @@ __all__ = [
     "WarmStaggerConfig",
     "make_strategy",
     "register_strategy",
+    "strategy_from_spec",
 ]

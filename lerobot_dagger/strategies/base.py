@@ -168,6 +168,21 @@ def make_strategy(config: StrategyConfig, round_index: int, gate=None) -> Strate
     return _IMPLEMENTATIONS[type(config)](config, round_index, gate)
 
 
+def strategy_from_spec(spec: str, preset: StrategyConfig | None = None) -> StrategyConfig:
+    """A strategy config from `name` or `name:field=value,field=value` (the benchmarks' short form).
+
+    `preset`: a config's own strategy; it is kept when `spec` names its type without options (its fields belong
+    to that preset), else the named type's class defaults with the options apply."""
+    name, _, options = spec.partition(":")
+    known = sorted(StrategyConfig.get_known_choices())
+    if name not in known:
+        raise ConfigError(f"Unknown strategy {name!r} in {spec!r}; expected one of {known}")
+    if preset is not None and preset.type == name and not options:
+        return preset
+    return draccus.parse(StrategyConfig.get_choice_class(name), config_path=None,
+                         args=[f"--{kv}" for kv in options.split(",") if kv])
+
+
 def action_discrepancy(policy_action: np.ndarray, expert_action: np.ndarray) -> float:
     """L2 distance between two (14,) actions (rad for joints, normalized opening for grippers)."""
     return float(np.linalg.norm(np.asarray(policy_action, np.float64) - np.asarray(expert_action, np.float64)))

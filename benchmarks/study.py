@@ -1,0 +1,370 @@
+"""The data-efficiency study: tasks × arms (strategies) × seeds, each run one job, every checkpoint re-evaluated.
+
+What it does (nothing else):
+  1. reads a study config (YAML, `configs/study.yaml`; `StudyConfig` below) and validates it before anything runs:
+     each task names a preset of that task, each arm a registered strategy (`name` or `name:field=value,...`, as
+     `dagger_vs_bc.py` takes them) with optional overrides of the preset (e.g. `--train.mode=residual`);
+  2. runs every (task, arm, seed) as an independent job through submitit (`executor`: `local` processes, `slurm`
+     for a cluster, `debug` in this process): the loop `lerobot-dagger run` in `<out>/runs/<task>/<arm>/seed<S>`,
+     then every round's checkpoint evaluated on `reeval_episodes` held-out seeds (`eval_seeds(seed, N)`, the same
+     scenes for every arm of a seed), cached in the run's `reeval_<N>.jsonl`;
+  3. resumes: a job whose `job.json` is on disk is not run again (its rows are read back), an unfinished one
+     continues its run (`--resume=true`) and re-uses the evaluations already cached;
+  4. writes `<out>/study.csv` (a row per checkpoint), `<out>/study_<task>.png` (success against cumulative expert
+     labels, expert cost and context switches; one line per arm, the mean over seeds with a band from the lowest
+     to the highest seed) and `<out>/study.md` (the table, generated from the same rows); with `--readme FILE`
+     the table replaces what stands between `<!-- study-table:start -->` and `<!-- study-table:end -->` there.
+
+Why submitit: the same `submit` / `result` calls run a job as a local process, in this process or as a SLURM job
+(one `AutoExecutor`, arrays with a parallelism limit), with the job's output and pickled result in a folder on
+disk; Ray would need a running cluster and its own scheduler for what is here a set of independent jobs.
+
+Usage:
+    MUJOCO_GL=egl HF_HUB_OFFLINE=1 python benchmarks/study.py --config configs/study.yaml [--readme README.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
+
+EXECUTORS = ("local", "slurm", "debug")
+TABLE_START, TABLE_END = "<!-- study-table:start -->", "<!-- study-table:end -->"
+#: CSV columns: one row per checkpoint (counts are cumulative over the run's rounds).
+COLUMNS = ("task", "arm", "strategy", "seed", "round", "expert_labels", "expert_cost", "expert_steps",
+           "context_switches", "interventions", "success_rate", "success_ci_low", "success_ci_high",
+           "n_eval_episodes", "checkpoint")
+#: x axes of the plots: CSV column → axis label.
+AXES = {"expert_labels": "cumulative expert labels", "expert_cost": "cumulative expert cost",
+        "context_switches": "cumulative context switches"}
+
+
+@dataclass
+class StudyArm:
+    """One line of the study: a strategy and the preset overrides it needs."""
+
+    # The arm's name in the CSV, plots and table (unique in the study).
+    name: str = ""
+    # `name` or `name:field=value,...` of a registered strategy (`lerobot_dagger.strategies`).
+    strategy: str = ""
+    # draccus overrides of the task preset for this arm only, e.g. ["--train.mode=residual"].
+    overrides: list[str] = field(default_factory=list)
+
+
+@dataclass
+class SlurmSettings:
+    """Parameters of `executor: slurm` (submitit's `slurm_*` parameters)."""
+
+    # SLURM partition (None: the cluster's default).
+    partition: str | None = None
+    # CPU cores of one job.
+    cpus_per_task: int = 2
+    # GPUs of one job (0: CPU presets).
+    gpus_per_node: int = 0
+
+
+@dataclass
+class StudyConfig:
+    """A study: every (task, arm, seed) is one job."""
+
+    # Folder of the study's runs, job logs and outputs.
+    output_dir: str = "outputs/study"
+    # Task → its preset (a `lerobot-dagger run` YAML config of that task).
+    tasks: dict[str, str] = field(default_factory=dict)
+    # The strategies compared on every task.
+    arms: list[StudyArm] = field(default_factory=list)
+    # Run seeds (demos, rollouts, training and held-out evaluation seeds follow each).
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    # draccus overrides of every preset, for every arm (the budget: e.g. ["--initial_demos=10", "--rounds=4"]).
+    overrides: list[str] = field(default_factory=list)
+    # Held-out episodes every checkpoint is re-evaluated on.
+    reeval_episodes: int = 200
+    # Env processes of a re-evaluation (results do not depend on it).
+    reeval_envs: int = 1
+    # torch intra-op threads of a job.
+    threads: int = 1
+    # "local" (a process per job), "slurm" (a SLURM job per job) or "debug" (jobs run in this process).
+    executor: str = "local"
+    # Jobs at once (local: per wave; slurm: the array's parallelism).
+    parallel: int = 2
+    # Wall-time limit of one job (minutes; submitit stops a job past it, a rerun of the study resumes it).
+    job_timeout_min: int = 24 * 60
+    # SLURM parameters (executor "slurm").
+    slurm: SlurmSettings = field(default_factory=SlurmSettings)
+
+    def validate(self) -> None:
+        """Refuse an unknown task or strategy, a preset of another task, duplicate names or bad counts, naming the
+        bad value and what was expected."""
+        from lerobot_dagger.envs import TASKS
+        from lerobot_dagger.errors import ConfigError
+        from lerobot_dagger.loop import load_config
+        from lerobot_dagger.strategies import strategy_from_spec
+
+        if not self.tasks:
+            raise ConfigError(f"study.tasks is empty; expected task → preset entries for some of {sorted(TASKS)}")
+        for task, preset in self.tasks.items():
+            if task not in TASKS:
+                raise ConfigError(f"Unknown task {task!r} in study.tasks; expected one of {sorted(TASKS)}")
+            if not Path(preset).is_file():
+                raise ConfigError(f"study.tasks.{task}={preset!r} is not a file; expected a preset (YAML / JSON)")
+            cfg = load_config(Path(preset), self.overrides)
+            if cfg.scene.task != task:
+                raise ConfigError(f"study.tasks.{task}={preset!r} is a {cfg.scene.task!r} preset; expected {task!r}")
+        if not self.arms:
+            raise ConfigError("study.arms is empty; expected at least one {name, strategy} entry")
+        names = [arm.name for arm in self.arms]
+        if len(set(names)) != len(names) or not all(names):
+            raise ConfigError(f"study.arms names {names} are invalid; expected unique, non-empty names")
+        for arm in self.arms:
+            strategy_from_spec(arm.strategy)  # an unknown strategy or field is refused here
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(
+                not isinstance(s, int) or s < 0 for s in self.seeds):
+            raise ConfigError(f"study.seeds={self.seeds!r} is invalid; expected distinct integers >= 0")
+        for name in ("reeval_episodes", "reeval_envs", "threads", "parallel", "job_timeout_min"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ConfigError(f"study.{name}={value!r} is invalid; expected an integer >= 1")
+        if self.executor not in EXECUTORS:
+            raise ConfigError(f"study.executor={self.executor!r} is invalid; expected one of {list(EXECUTORS)}")
+
+
+@dataclass(frozen=True)
+class Job:
+    """One (task, arm, seed) run: everything the job needs, picklable."""
+
+    task: str
+    preset: str
+    arm: str
+    strategy: str
+    overrides: tuple[str, ...]
+    seed: int
+    run_dir: str
+    reeval_episodes: int
+    reeval_envs: int
+    threads: int
+
+    @property
+    def done_file(self) -> Path:
+        return Path(self.run_dir) / "job.json"
+
+
+def load_study(path: Path) -> StudyConfig:
+    import draccus
+
+    with draccus.config_type("json" if path.suffix == ".json" else "yaml"):
+        return draccus.parse(StudyConfig, config_path=path, args=[])
+
+
+def study_jobs(study: StudyConfig) -> list[Job]:
+    """Every (task, arm, seed) of the study, in that order."""
+    out = Path(study.output_dir)
+    return [Job(task, preset, arm.name, arm.strategy, (*study.overrides, *arm.overrides), seed,
+                str(out / "runs" / task / arm.name / f"seed{seed}"), study.reeval_episodes, study.reeval_envs,
+                study.threads)
+            for task, preset in study.tasks.items() for arm in study.arms for seed in study.seeds]
+
+
+def run_job(job: Job) -> list[dict]:
+    """Run (or resume) the job's loop, re-evaluate each round's checkpoint; its CSV rows. Writes `job.json` last."""
+    import torch
+
+    from lerobot_dagger.config import EvalSettings
+    from lerobot_dagger.evaluate import evaluate
+    from lerobot_dagger.loop import load_config, read_progress, run
+    from lerobot_dagger.strategies import strategy_from_spec
+
+    torch.set_num_threads(job.threads)
+    out = Path(job.run_dir)
+    t0 = time.perf_counter()
+    cfg = load_config(Path(job.preset), [f"--output_dir={out}", f"--seed={job.seed}", *job.overrides])
+    cfg.strategy = strategy_from_spec(job.strategy, cfg.strategy)
+    cfg.resume = out.exists()
+    run(cfg)
+    checkpoints = read_progress(out)["checkpoints"]
+    cache = out / f"reeval_{job.reeval_episodes}.jsonl"
+    evaluated = {r["checkpoint"]: r for r in map(json.loads, cache.read_text().splitlines())} if cache.exists() else {}
+    rows, totals = [], dict.fromkeys(("expert_steps", "context_switches", "interventions"), 0)
+    for m in sorted(map(json.loads, (out / "metrics.jsonl").read_text().splitlines()), key=lambda m: m["round"]):
+        checkpoint = checkpoints[str(m["round"])]
+        if checkpoint not in evaluated:
+            ev = evaluate(checkpoint, cfg.scene, EvalSettings(episodes=job.reeval_episodes, num_envs=job.reeval_envs),
+                          seed=job.seed, progress=False)
+            evaluated[checkpoint] = {"checkpoint": checkpoint, **ev.as_dict()}
+            with cache.open("a") as f:  # appended as it goes: a killed job keeps what it evaluated
+                f.write(json.dumps(evaluated[checkpoint]) + "\n")
+        for key, source in (("expert_steps", "expert_time_steps"), ("context_switches", "context_switches"),
+                            ("interventions", "interventions")):
+            totals[key] += m.get(source) or 0
+        ev = evaluated[checkpoint]
+        rows.append({"task": job.task, "arm": job.arm, "strategy": job.strategy, "seed": job.seed,
+                     "round": m["round"], "expert_labels": m["cumulative_expert_labels"],
+                     "expert_cost": round(m["cumulative_expert_cost"], 3), **totals,
+                     **{k: ev[k] for k in ("success_rate", "success_ci_low", "success_ci_high", "n_eval_episodes")},
+                     "checkpoint": checkpoint})
+    job.done_file.write_text(json.dumps({"job": asdict(job), "rows": rows,
+                                         "seconds": round(time.perf_counter() - t0, 1)}, indent=1))
+    return rows
+
+
+def make_executor(study: StudyConfig):
+    """The submitit executor of `study.executor`, its logs and pickled results under `<out>/jobs`."""
+    import submitit
+
+    folder = Path(study.output_dir) / "jobs" / "%j"
+    if study.executor == "debug":
+        return submitit.DebugExecutor(folder=folder)
+    if study.executor == "local":
+        executor = submitit.LocalExecutor(folder=folder)
+        executor.update_parameters(timeout_min=study.job_timeout_min)  # submitit's local default is 2 minutes
+        return executor
+    executor = submitit.AutoExecutor(folder=folder, cluster="slurm")
+    s = study.slurm
+    executor.update_parameters(timeout_min=study.job_timeout_min, cpus_per_task=s.cpus_per_task,
+                               gpus_per_node=s.gpus_per_node, slurm_partition=s.partition,
+                               slurm_array_parallelism=study.parallel)
+    return executor
+
+
+def run_study(study: StudyConfig) -> list[dict]:
+    """Every job's rows: finished jobs read back from disk, the others run through the executor."""
+    import cloudpickle
+    import submitit
+
+    # The job function travels by value: this script is not an importable module where the job runs.
+    cloudpickle.register_pickle_by_value(sys.modules[run_job.__module__])
+    jobs = study_jobs(study)
+    todo = [job for job in jobs if not job.done_file.exists()]
+    print(f"study: {len(jobs)} jobs, {len(jobs) - len(todo)} finished on disk, {len(todo)} to run "
+          f"({study.executor} executor, {study.parallel} at once)", flush=True)
+    executor = make_executor(study)
+    if isinstance(executor, submitit.AutoExecutor):
+        for future in executor.map_array(run_job, todo):
+            future.result()
+    else:
+        for start in range(0, len(todo), study.parallel):
+            wave = [executor.submit(run_job, job) for job in todo[start:start + study.parallel]]
+            for job, future in zip(todo[start:start + study.parallel], wave):
+                future.result()
+                print(f"done: {job.task} / {job.arm} / seed {job.seed}", flush=True)
+    return [row for job in jobs for row in json.loads(job.done_file.read_text())["rows"]]
+
+
+def write_csv(rows: list[dict], path: Path) -> Path:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def read_csv(path: Path) -> list[dict]:
+    """The rows of `write_csv`, with its numbers as numbers."""
+    ints = {"seed", "round", "expert_labels", "expert_steps", "context_switches", "interventions", "n_eval_episodes"}
+    floats = {"expert_cost", "success_rate", "success_ci_low", "success_ci_high"}
+    with path.open() as f:
+        return [{k: int(v) if k in ints else float(v) if k in floats else v for k, v in row.items()}
+                for row in csv.DictReader(f)]
+
+
+def _by_round(rows: list[dict]) -> dict[tuple[str, str], dict[int, list[dict]]]:
+    """(task, arm) → round → the seeds' rows."""
+    out: dict[tuple[str, str], dict[int, list[dict]]] = {}
+    for r in rows:
+        out.setdefault((r["task"], r["arm"]), {}).setdefault(r["round"], []).append(r)
+    return out
+
+
+def plot_study(rows: list[dict], out: Path) -> list[Path]:
+    """One PNG per task: success against each of `AXES`, a line per arm (mean over seeds, band lowest-highest)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    grouped, written = _by_round(rows), []
+    for task in dict.fromkeys(r["task"] for r in rows):
+        fig, axes = plt.subplots(1, len(AXES), figsize=(5 * len(AXES), 4), squeeze=False)
+        for ax, (column, label) in zip(axes[0], AXES.items()):
+            for (t, arm), rounds in grouped.items():
+                if t != task:
+                    continue
+                x = [np.mean([r[column] for r in rounds[k]]) for k in sorted(rounds)]
+                y = [[100 * r["success_rate"] for r in rounds[k]] for k in sorted(rounds)]
+                line, = ax.plot(x, [np.mean(v) for v in y], marker="o", label=arm)
+                ax.fill_between(x, [min(v) for v in y], [max(v) for v in y], color=line.get_color(), alpha=0.15)
+            ax.set_xlabel(label)
+            ax.set_ylabel("success on held-out seeds (%)")
+            ax.set_ylim(0, 100)
+            ax.grid(alpha=0.3)
+        axes[0][0].legend(fontsize=8)
+        seeds = sorted({r["seed"] for r in rows if r["task"] == task})
+        fig.suptitle(f"{task}: mean over seeds {seeds}, band from the lowest to the highest seed")
+        fig.tight_layout()
+        path = out / f"study_{task}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def study_table(rows: list[dict]) -> str:
+    """The Markdown table of the rows: per task, arm and round the means over seeds and each seed's success."""
+    lines = ["| task | arm | round | expert labels | expert cost | context switches | success per seed (%) | mean |",
+             "|---|---|---|---|---|---|---|---|"]
+    for (task, arm), rounds in _by_round(rows).items():
+        for k in sorted(rounds):
+            seeds = sorted(rounds[k], key=lambda r: r["seed"])
+            mean = {c: sum(r[c] for r in seeds) / len(seeds)
+                    for c in ("expert_labels", "expert_cost", "context_switches", "success_rate")}
+            per_seed = " / ".join(f"{100 * r['success_rate']:.1f}" for r in seeds)
+            lines.append(f"| {task} | {arm} | {k} | {mean['expert_labels']:.0f} | {mean['expert_cost']:.0f} | "
+                         f"{mean['context_switches']:.0f} | {per_seed} | **{100 * mean['success_rate']:.1f}** |")
+    episodes = sorted({r["n_eval_episodes"] for r in rows})
+    return "\n".join(lines) + f"\n\nSuccess on {episodes} held-out seeds per checkpoint, seeds in increasing order.\n"
+
+
+def update_readme(readme: Path, table: str) -> None:
+    """Replace the text between the study-table markers of `readme` with `table`."""
+    text = readme.read_text()
+    if TABLE_START not in text or TABLE_END not in text:
+        raise ValueError(f"{readme} has no {TABLE_START} ... {TABLE_END} block for the study's table")
+    head, rest = text.split(TABLE_START, 1)
+    readme.write_text(f"{head}{TABLE_START}\n{table}{TABLE_END}{rest.split(TABLE_END, 1)[1]}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", type=Path, required=True, help="the study config (YAML)")
+    ap.add_argument("--readme", type=Path, default=None, help="write the table into this file's study-table block")
+    args = ap.parse_args(argv)
+    study = load_study(args.config)
+    study.validate()
+    out = Path(study.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    rows = run_study(study)
+    csv_path = write_csv(rows, out / "study.csv")
+    rows = read_csv(csv_path)  # plots and table from the file's rows, exactly
+    pngs = plot_study(rows, out)
+    table = study_table(rows)
+    (out / "study.md").write_text(table)
+    if args.readme:
+        update_readme(args.readme, table)
+    print(table)
+    print(f"study: {csv_path}, {', '.join(map(str, pngs))}, {out / 'study.md'} ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

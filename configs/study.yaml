@@ -1,0 +1,29 @@
+# The data-efficiency study (benchmarks/study.py): every (task, arm, seed) is one job of `lerobot-dagger run`
+# from the task's CPU preset, in the low-data regime (10 demos, then 4 rounds of 10 episodes), every checkpoint
+# re-evaluated on the same 200 held-out seeds. 2 tasks x 11 arms x 3 seeds = 66 jobs.
+output_dir: outputs/study
+tasks:
+  transfer_cube: configs/transfer_cube_cpu.yaml
+  insertion: configs/insertion_cpu.yaml
+seeds: [0, 1, 2]
+overrides: ["--initial_demos=10"]
+arms:
+  - {name: bc, strategy: bc}
+  # β mixed per executed chunk (the README's "β-DAgger's decline"), decaying over the rounds
+  - {name: dagger, strategy: "dagger:beta=0.5,schedule=exponential,decay=0.5,block=10"}
+  - {name: hg_dagger, strategy: hg_dagger}
+  - {name: ensemble_dagger, strategy: ensemble_dagger}
+  - {name: safe_dagger, strategy: safe_dagger}
+  - {name: lazy_dagger, strategy: lazy_dagger}
+  - {name: thrifty_dagger, strategy: thrifty_dagger}
+  - {name: lazy_dagger_query, strategy: "lazy_dagger_query:fraction=0.2"}
+  - {name: stagger, strategy: stagger}
+  - {name: warm_stagger, strategy: warm_stagger}
+  # CR-DAgger's residual head on the frozen round-0 policy, trained on HG-DAgger's corrections
+  - {name: residual, strategy: hg_dagger, overrides: ["--train.mode=residual", "--train.residual.type=act_residual"]}
+reeval_episodes: 200
+reeval_envs: 1
+threads: 1
+executor: local
+# two jobs at once share the 2 cores of the development machine; raise it on a bigger one
+parallel: 2
