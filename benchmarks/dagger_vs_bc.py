@@ -12,7 +12,7 @@ With `--reeval N`, every round's checkpoint of every strategy is evaluated again
 `eval_episodes` of them), printed with Wilson 95% intervals, written to `<out>/reeval_<N>.jsonl` (the runs'
 metrics rows with these successes) and plotted as `<out>/dagger_vs_bc_reeval_<N>.png`: 40 episodes give intervals of
 about ±15 points, 200 about ±7. Finished runs are not repeated (they resume as complete), nor are re-evaluations
-already in `<out>/reeval_<N>.jsonl` (same strategy, round and label count), so `--reeval` can follow a
+already in `<out>/reeval_<N>.jsonl` (same run, strategy, round and label count), so `--reeval` can follow a
 comparison already on disk, and strategies run as separate processes (`--strategies bc` etc., same `--out`)
 can be joined by one more call with all of them.
 
@@ -120,13 +120,13 @@ def print_rows(rows: list[dict]) -> None:
 def reevaluate(configs, metrics, n: int, path: Path, *, title: str, num_envs: int = 1) -> None:
     """Evaluate each round's checkpoint on `n` held-out seeds; write the runs' metrics rows with these success
     fields (`EvalResult.as_dict()`) to `path`, print them and plot them (`<path's folder>/dagger_vs_bc_reeval_<n>.png`).
-    Rows already in `path` for the same strategy, round and label count are reused."""
+    Rows already in `path` for the same run, strategy, round and label count are reused."""
     from lerobot_dagger.config import EvalSettings
     from lerobot_dagger.evaluate import evaluate
     from lerobot_dagger.plots import plot_runs
 
-    def key(row: dict) -> tuple:
-        return row["strategy"], row["round"], row["cumulative_expert_labels"]
+    def key(row: dict) -> tuple:  # the run too: two runs of one strategy type may label alike
+        return row.get("run"), row["strategy"], row["round"], row["cumulative_expert_labels"]
 
     done = {key(r): r for r in map(json.loads, path.read_text().splitlines())} if path.exists() else {}
     rows = []

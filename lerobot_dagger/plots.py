@@ -83,12 +83,26 @@ def empty_panels(rows: list[dict[str, Any]]) -> dict[str, str]:
     return {name: text for name, (text, nothing) in checks.items() if nothing}
 
 
+def plot_series(metrics_paths: Sequence[Path | str]) -> list[tuple[str, list[dict[str, Any]]]]:
+    """(legend label, rows by round) per series: one per run and strategy of each metrics file (a re-evaluation
+    file holds several runs; two runs of one strategy type with other options stay two series)."""
+    if not metrics_paths:
+        raise MetricsError("no metrics files given")
+    series = []
+    for p in map(Path, metrics_paths):
+        by_run: dict[tuple[str, str], list[dict[str, Any]]] = {}
+        for r in read_metrics(p):
+            by_run.setdefault((str(r.get("run", "")), str(r["strategy"])), []).append(r)
+        series += [(_series_label(group, p if p.is_file() else p / METRICS_FILE), group) for group in by_run.values()]
+    return series
+
+
 def plot_runs(metrics_paths: Sequence[Path | str], out_png: Path | str, *, title: str | None = None) -> Path:
     """Plot one or several runs' metrics on one figure and write it as a PNG.
 
     Args:
         metrics_paths: `metrics.jsonl` files or run directories holding one. Rows of one file with several
-            strategies are split into one series per strategy.
+            runs or strategies are split into one series per run and strategy.
         out_png: output path (parent directories are created).
         title: figure title (default: "DAgger runs").
 
@@ -103,18 +117,7 @@ def plot_runs(metrics_paths: Sequence[Path | str], out_png: Path | str, *, title
     matplotlib.use("Agg")  # headless, no display needed; must precede pyplot import
     import matplotlib.pyplot as plt
 
-    if not metrics_paths:
-        raise MetricsError("no metrics files given")
-    series: list[tuple[str, list[dict[str, Any]]]] = []
-    for p in metrics_paths:
-        p = Path(p)
-        rows = read_metrics(p)
-        by_strategy: dict[str, list[dict[str, Any]]] = {}
-        for r in rows:
-            by_strategy.setdefault(str(r["strategy"]), []).append(r)
-        for group in by_strategy.values():
-            series.append((_series_label(group, p if p.is_file() else p / METRICS_FILE), group))
-
+    series = plot_series(metrics_paths)
     fig, (ax_s, ax_k, ax_c, ax_t, ax_i) = plt.subplots(1, 5, figsize=(26, 4.8), constrained_layout=True)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     n = len(series)

@@ -44,6 +44,18 @@ def test_plot_runs_library(tmp_path):
     _check_png(out)
 
 
+def test_one_file_with_two_runs_of_one_strategy_gives_two_series(tmp_path):
+    from lerobot_dagger.plots import plot_series
+
+    a = _write_run(tmp_path / "lq-doubt", "lazy_dagger_query")
+    b = _write_run(tmp_path / "lq-random", "lazy_dagger_query")
+    joined = tmp_path / "reeval.jsonl"
+    joined.write_text((a / "metrics.jsonl").read_text() + (b / "metrics.jsonl").read_text())
+    series = plot_series([joined])
+    assert [(label, len(rows)) for label, rows in series] == [
+        ("lq-doubt (lazy_dagger_query)", 4), ("lq-random (lazy_dagger_query)", 4)]
+
+
 def test_plot_cli_writes_png(tmp_path):
     from lerobot_dagger.cli import main
 
