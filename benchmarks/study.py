@@ -248,7 +248,7 @@ def run_study(study: StudyConfig) -> list[dict]:
           f"({study.executor} executor, {study.parallel} at once)", flush=True)
     executor = make_executor(study)
     if isinstance(executor, submitit.AutoExecutor):
-        for future in executor.map_array(run_job, todo):
+        for future in executor.map_array(run_job, todo) if todo else []:
             future.result()
     else:
         for start in range(0, len(todo), study.parallel):
