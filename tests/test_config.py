@@ -23,8 +23,9 @@ from lerobot_dagger.strategies import DAggerConfig
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
-@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.yaml")), ids=lambda p: p.name)
-def test_every_preset_parses(path):
+@pytest.mark.parametrize("path", sorted(p for p in CONFIGS.glob("*.yaml") if not p.name.startswith("study")),
+                         ids=lambda p: p.name)
+def test_every_preset_parses(path):  # the study's config is checked with the study (tests/test_benchmarks.py)
     cfg = load_config(path)
     cfg.validate()
     assert cfg.policy.type in ("act", "diffusion") and cfg.policy.push_to_hub is False
