@@ -131,15 +131,14 @@ def test_study_config_refuses_unknown_tasks_strategies_and_mismatched_presets(tm
 
 
 def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_finished_jobs(tmp_path, capsys):
-    """A study killed after its first job continues with the second only (here through the local executor, a
-    process per job; the killed one ran its jobs in its own process, submitit's debug executor), and its CSV, plot
-    and table come from the same rows."""
+    """The local executor runs each job as a process; a study killed after its first job continues with the
+    second only, and its CSV, plot and table come from the same rows."""
     import os
     import signal
     import subprocess
     import time
 
-    config = _tiny_study(tmp_path, executor="debug")
+    config = _tiny_study(tmp_path)
     proc = subprocess.Popen([sys.executable, str(BENCHMARKS / "study.py"), "--config", str(config)],
                             start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     first = tmp_path / "study/runs/transfer_cube/bc/seed4/job.json"
@@ -151,7 +150,6 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
     proc.wait()
     finished = first.stat().st_mtime_ns
 
-    config = _tiny_study(tmp_path, executor="local")
     readme = tmp_path / "README.md"
     readme.write_text("intro\n<!-- study-table:start -->\nold\n<!-- study-table:end -->\nrest\n")
     study = _script("study")
