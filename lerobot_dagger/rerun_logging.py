@@ -96,6 +96,7 @@ SOURCE_COLORS = {
     ControlSource.HUMAN: (214, 39, 40),
     ControlSource.BETA_EXPERT: (188, 189, 34),
     ControlSource.DATASET: (127, 127, 127),
+    ControlSource.CORRECTED: (23, 190, 207),
 }
 SEGMENT_COLORS = {Segment.RECOVERY: (148, 103, 189), Segment.CORRECTION: (140, 86, 75)}
 # y levels of the bars in the control view (intervention itself is a 0/1 line below them).

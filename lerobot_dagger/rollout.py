@@ -6,8 +6,8 @@ One step of an episode (see `run_episode`)::
     label  = expert.act(state)                       # what the expert would do here (always, ~1 ms)
     propose = learner.act(obs)                       # the learner's proposal (skipped for pure demos)
     d      = strategy.decide(propose, label)         # who acts, is it a label, gate score, segment
-    exec   = label if d.expert_acts else propose
-    frame  = obs + {action: label if d.labeled else exec, provenance...}
+    exec   = strategy.execute(d, propose, label)     # the expert's action if it acts, else the proposal
+    frame  = obs + {action: (d.label or label) if d.labeled else exec, provenance...}   # d.label: cr_dagger
     obs    = env.step(exec)
 
 Action chunking on a handover: whenever control passes between learner and expert (either way) the learner's
@@ -68,7 +68,8 @@ class EpisodeResult:
 def make_frame(obs: dict, features: dict, decision: Decision, label, executed, proposal) -> dict:
     """A recorder frame: the observation's features and the step's provenance (`label` / `proposal` None → NaN)."""
     frame = schema.observation_to_frame(obs, features)
-    frame[schema.ACTION] = np.asarray(label if decision.labeled else executed, dtype=np.float32)
+    target = (label if decision.label is None else decision.label) if decision.labeled else executed
+    frame[schema.ACTION] = np.asarray(target, dtype=np.float32)
     frame[schema.INTERVENTION] = np.array([decision.intervention])
     frame[schema.CONTROL_SOURCE] = np.array([int(decision.source)], dtype=np.int64)
     frame[schema.EXPERT_LABELED] = np.array([decision.labeled])

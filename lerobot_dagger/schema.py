@@ -72,6 +72,8 @@ class ControlSource(IntEnum):
     BETA_EXPERT = 3
     #: Recorded by another tool (a stock LeRobot dataset the plugin adopted, `adoption`): who acted is not known.
     DATASET = 4
+    #: The learner's action with the expert's bounded push added (`cr_dagger`): the learner stays in control.
+    CORRECTED = 5
 
 
 class Segment(IntEnum):

@@ -130,17 +130,19 @@ def test_study_config_refuses_unknown_tasks_strategies_and_mismatched_presets(tm
         assert not (tmp_path / "study").exists()  # refused before anything is written
 
 
-def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_finished_jobs(tmp_path, capsys):
+def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_finished_jobs(tmp_path):
     """The local executor runs each job as a process; a study killed after its first job continues with the
-    second only, and its CSV, plot and table come from the same rows."""
+    second only, and its CSV, plot and table come from the same rows. Both studies run as processes of their own,
+    as a user runs them: importing submitit configures `logging` process-wide (`dictConfig`, its handlers bound to
+    the streams of that moment), which inside a pytest worker broke the capture of the tests after it."""
     import os
     import signal
     import subprocess
     import time
 
     config = _tiny_study(tmp_path)
-    proc = subprocess.Popen([sys.executable, str(BENCHMARKS / "study.py"), "--config", str(config)],
-                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    command = [sys.executable, str(BENCHMARKS / "study.py"), "--config", str(config)]
+    proc = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     first = tmp_path / "study/runs/transfer_cube/bc/seed4/job.json"
     deadline = time.monotonic() + 240
     while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
@@ -152,10 +154,11 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
 
     readme = tmp_path / "README.md"
     readme.write_text("intro\n<!-- study-table:start -->\nold\n<!-- study-table:end -->\nrest\n")
-    study = _script("study")
-    assert study.main(["--config", str(config), "--readme", str(readme)]) == 0
-    assert "1 finished on disk, 1 to run" in capsys.readouterr().out
+    resumed = subprocess.run([*command, "--readme", str(readme)], capture_output=True, text=True, timeout=400)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "1 finished on disk, 1 to run" in resumed.stdout
     assert first.stat().st_mtime_ns == finished  # not run again
+    study = _script("study")
     rows = study.read_csv(tmp_path / "study/study.csv")
     assert [(r["arm"], r["round"]) for r in rows] == [("bc", 0), ("bc", 1), ("hg", 0), ("hg", 1)]
     assert all(r["seed"] == 4 and r["n_eval_episodes"] == 2 for r in rows)

@@ -14,6 +14,7 @@ import pytest
 import torch
 from fixtures import SEGMENTS_REPO_ID, data_frames, tiny_run_config
 
+from lerobot_dagger import schema
 from lerobot_dagger.config import TrainingViewConfig, TrainSettings
 from lerobot_dagger.errors import CheckpointNotFoundError, ConfigError
 from lerobot_dagger.loop import read_progress, run
@@ -21,15 +22,16 @@ from lerobot_dagger.policies.act_residual.configuration_act_residual import ACTR
 from lerobot_dagger.policies.act_residual.modeling_act_residual import ACTResidualPolicy
 from lerobot_dagger.policies.residual.base_checkpoint import BaseCheckpointChangedError, file_hashes
 from lerobot_dagger.policies.residual.modeling_residual import residual_targets
-from lerobot_dagger.strategies import HGDAggerConfig
+from lerobot_dagger.strategies import CRDAggerConfig, HGDAggerConfig
 from lerobot_dagger.training import train_policy
 from lerobot_dagger.training_view import frame_weights
 
 
 @pytest.fixture(scope="module")
 def residual_run(tmp_path_factory) -> Path:
-    """A tiny loop run with `--train.mode=residual`: round 0 trains an ACT base, round 1 a residual head on it."""
-    cfg = tiny_run_config(tmp_path_factory.mktemp("res") / "run", strategy=HGDAggerConfig(threshold=0.05, window=1,
+    """A tiny loop run with `--train.mode=residual`: round 0 trains an ACT base, round 1 (CR-DAgger's bounded pushes
+    on the executing base) a residual head on it."""
+    cfg = tiny_run_config(tmp_path_factory.mktemp("res") / "run", strategy=CRDAggerConfig(threshold=0.05, window=1,
                                                                                          release_threshold=0.02))
     cfg.scene.effort = True  # the head also sees the actuator forces
     cfg.train.mode = "residual"
@@ -73,6 +75,28 @@ def test_residual_rounds_train_a_head_on_the_frozen_round0_base(residual_run):
     torch.testing.assert_close(policy.predict_action_chunk(_obs(frame)), saved.predict_action_chunk(_obs(frame)))
     rows = [json.loads(line) for line in (residual_run / "metrics.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [0, 1] and rows[1]["train_steps"] == 3  # round_steps
+
+
+def test_cr_dagger_rounds_record_bounded_pushes_on_the_executing_base(residual_run):
+    """Round 1's corrected frames: executed = action = the base's proposal + a push within the bounds, the expert's
+    full label kept apart; no frame is under the expert's control."""
+    frames = data_frames(residual_run / "dataset")
+    round1 = frames[frames.dagger_round == 1]
+    source = round1[schema.CONTROL_SOURCE].to_numpy().reshape(-1)
+    corrected = source == int(schema.ControlSource.CORRECTED)
+    assert corrected.any() and set(source[~corrected]) <= {int(schema.ControlSource.POLICY)}
+    stack = {k: np.stack(round1[k].to_numpy())[corrected] for k in
+             (schema.ACTION, schema.EXECUTED_ACTION, schema.POLICY_ACTION, schema.EXPERT_ACTION)}
+    np.testing.assert_array_equal(stack[schema.ACTION], stack[schema.EXECUTED_ACTION])
+    push = stack[schema.ACTION] - stack[schema.POLICY_ACTION]
+    bound = CRDAggerConfig().push_bound(14)
+    assert np.all(np.abs(push) <= bound + 1e-6)
+    wanted = stack[schema.EXPERT_ACTION] - stack[schema.POLICY_ACTION]
+    np.testing.assert_allclose(push, np.clip(wanted, -bound, bound), atol=1e-6)
+    assert np.any(np.abs(wanted) > bound)  # an untrained base is far off: the bound did cut
+    flags = {k: np.stack(round1[k].to_numpy()).reshape(-1) for k in (schema.INTERVENTION, schema.EXPERT_LABELED)}
+    assert np.array_equal(flags[schema.INTERVENTION], corrected)
+    assert np.array_equal(flags[schema.EXPERT_LABELED], corrected)
 
 
 def test_training_leaves_the_base_bit_identical(residual_run, tmp_path):

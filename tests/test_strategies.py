@@ -10,7 +10,14 @@ import pytest
 
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.schema import ControlSource, Segment
-from lerobot_dagger.strategies import BCConfig, DAggerConfig, HGDAggerConfig, StrategyConfig, make_strategy
+from lerobot_dagger.strategies import (
+    BCConfig,
+    CRDAggerConfig,
+    DAggerConfig,
+    HGDAggerConfig,
+    StrategyConfig,
+    make_strategy,
+)
 
 
 def test_beta_schedules():
@@ -139,6 +146,41 @@ def test_hg_dagger_gate_takes_over_and_hands_back():
 def test_hg_dagger_config_errors(kwargs, match):
     with pytest.raises(ConfigError, match=match):
         make_strategy(HGDAggerConfig(**kwargs), 1)
+
+
+def test_cr_dagger_pushes_the_learner_within_the_bound_and_keeps_it_in_control():
+    """While the gate is engaged the executed action and the label are the proposal plus the expert's delta clipped
+    per dimension (joints and grippers bounded apart); the learner stays in control (no handover)."""
+    from lerobot_dagger.schema import ARM_JOINT_DIMS, GRIPPER_DIMS
+
+    cfg = CRDAggerConfig(threshold=0.1, window=2, release_threshold=0.05, release_window=2, max_joint_push=0.05,
+                         max_gripper_push=0.2)
+    strategy = make_strategy(cfg, 1)
+    strategy.reset(np.random.default_rng(0))
+    proposal = np.zeros(14, dtype=np.float32)
+    expert = np.full(14, 0.02)
+    expert[0], expert[GRIPPER_DIMS[0]], expert[GRIPPER_DIMS[1]] = -0.3, 0.9, 0.1  # beyond / within the bounds
+    out = [strategy.decide(proposal, expert) for _ in range(3)]
+    assert [d.source for d in out] == [ControlSource.POLICY, ControlSource.CORRECTED, ControlSource.CORRECTED]
+    assert not any(d.expert_acts for d in out) and not out[0].labeled and out[0].label is None
+    d = out[1]
+    assert d.labeled and d.intervention and d.segment == Segment.CORRECTION
+    want = np.full(14, 0.02)
+    want[0], want[GRIPPER_DIMS[0]], want[GRIPPER_DIMS[1]] = -0.05, 0.2, 0.1
+    np.testing.assert_allclose(d.label, want, rtol=1e-6)
+    assert d.label.dtype == proposal.dtype
+    np.testing.assert_array_equal(strategy.execute(d, proposal, expert), d.label)
+    assert np.all(np.abs(d.label - proposal)[ARM_JOINT_DIMS] <= 0.05 + 1e-7)
+    near = [strategy.decide(expert, expert) for _ in range(2)]  # the learner agrees: released after 2 steps
+    assert [n.source for n in near] == [ControlSource.CORRECTED, ControlSource.POLICY]
+    assert strategy.episode_stats() == {"pushes": 3, "clipped_pushes": 2}
+
+
+@pytest.mark.parametrize("field", ["max_joint_push", "max_gripper_push"])
+@pytest.mark.parametrize("value", [0.0, -0.1, float("nan")])
+def test_cr_dagger_refuses_a_push_bound_that_is_not_positive(field, value):
+    with pytest.raises(ConfigError, match=f"strategy.{field} must be > 0, got {value}"):
+        make_strategy(CRDAggerConfig(**{field: value}), 1)
 
 
 def test_registry_and_cli_selection():

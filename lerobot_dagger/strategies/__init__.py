@@ -10,6 +10,7 @@ from lerobot_dagger.strategies.base import (
     strategy_from_spec,
 )
 from lerobot_dagger.strategies.bc import BCConfig
+from lerobot_dagger.strategies.cr_dagger import CRDAggerConfig
 from lerobot_dagger.strategies.dagger import DAggerConfig
 from lerobot_dagger.strategies.ensemble_dagger import EnsembleDAggerConfig
 from lerobot_dagger.strategies.gated import GatedConfig
@@ -23,6 +24,7 @@ from lerobot_dagger.strategies.thrifty_dagger import ThriftyDAggerConfig
 
 __all__ = [
     "BCConfig",
+    "CRDAggerConfig",
     "DAggerConfig",
     "Decision",
     "EnsembleDAggerConfig",

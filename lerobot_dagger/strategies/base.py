@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import draccus
 import numpy as np
@@ -29,10 +29,14 @@ class Decision:
 
     Attributes:
         source: who produces the executed action.
-        labeled: the frame's training label (`action`) is the expert's action (else the executed action).
-        intervention: the expert/human is in control because it intervened (LeRobot's `intervention` flag).
+        labeled: the frame's training label (`action`) is an expert label: `label` where the strategy gives one,
+            else the expert's action (not labeled: the executed action).
+        intervention: the expert/human intervened at this step (LeRobot's `intervention` flag): it took over, or
+            (`cr_dagger`) it corrected the learner's action.
         gate_score: the strategy's gate signal for this step (NaN if it has none).
         segment: where the frame lies relative to an intervention.
+        label: (14,) the label where it is not the expert's own action (`cr_dagger`: the learner's action plus the
+            expert's bounded push); None otherwise.
     """
 
     source: ControlSource
@@ -40,6 +44,7 @@ class Decision:
     intervention: bool = False
     gate_score: float = float("nan")
     segment: Segment = Segment.NONE
+    label: np.ndarray | None = field(default=None, compare=False)
 
     @property
     def expert_acts(self) -> bool:
