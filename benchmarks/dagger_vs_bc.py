@@ -12,7 +12,7 @@ With `--reeval N`, every round's checkpoint of every strategy is evaluated again
 `eval_episodes` of them), printed with Wilson 95% intervals, written to `<out>/reeval_<N>.jsonl` (the runs'
 metrics rows with these successes) and plotted as `<out>/dagger_vs_bc_reeval_<N>.png`: 40 episodes give intervals of
 about ±15 points, 200 about ±7. Finished runs are not repeated (they resume as complete), nor are re-evaluations
-already in `<out>/reeval_<N>.jsonl` (same run, strategy, round and label count), so `--reeval` can follow a
+already cached in a run's own `reeval_<N>.jsonl` (`lerobot_dagger.reevaluation`), so `--reeval` can follow a
 comparison already on disk, and strategies run as separate processes (`--strategies bc` etc., same `--out`)
 can be joined by one more call with all of them.
 
@@ -90,7 +90,6 @@ def main() -> None:
     if args.reeval > 0:
         reevaluate(
             configs,
-            metrics,
             args.reeval,
             args.out / f"reeval_{args.reeval}.jsonl",
             num_envs=args.reeval_envs,
@@ -117,41 +116,22 @@ def print_rows(rows: list[dict]) -> None:
               f"{switches[m['strategy']]:>10}{gated:>8}{m['success_rate']:>10.2f}{ci:>16}{wall:>9.0f}")
 
 
-def reevaluate(configs, metrics, n: int, path: Path, *, title: str, num_envs: int = 1) -> None:
-    """Evaluate each round's checkpoint on `n` held-out seeds; write the runs' metrics rows with these success
-    fields (`EvalResult.as_dict()`) to `path`, print them and plot them (`<path's folder>/dagger_vs_bc_reeval_<n>.png`).
-    Rows already in `path` for the same run, strategy, round and label count are reused."""
+def reevaluate(configs, n: int, path: Path, *, title: str, num_envs: int = 1) -> None:
+    """Evaluate each round's checkpoint on `n` held-out seeds (`reevaluation.reevaluate_run`: cached in each run's
+    `reeval_<n>.jsonl`); write the runs' metrics rows with these success fields (`EvalResult.as_dict()`) to `path`,
+    print them and plot them (`<path's folder>/dagger_vs_bc_reeval_<n>.png`)."""
     from lerobot_dagger.config import EvalSettings
-    from lerobot_dagger.evaluate import evaluate
     from lerobot_dagger.plots import plot_runs
+    from lerobot_dagger.reevaluation import reevaluate_run
 
-    def key(row: dict) -> tuple:  # the run too: two runs of one strategy type may label alike
-        return row.get("run"), row["strategy"], row["round"], row["cumulative_expert_labels"]
-
-    done = {key(r): r for r in map(json.loads, path.read_text().splitlines())} if path.exists() else {}
-    rows = []
     print(f"re-evaluation on eval_seeds(seed, {n}), Wilson 95% intervals")
     print(HEADER)
-    for cfg, metrics_path in zip(configs, metrics):
-        progress = json.loads((cfg.output_dir / "progress.json").read_text())
-        for line in metrics_path.read_text().splitlines():
-            m = json.loads(line)
-            row = done.get(key(m))
-            if row is None:
-                ev = evaluate(
-                    progress["checkpoints"][str(m["round"])],
-                    cfg.scene,
-                    EvalSettings(episodes=n, num_envs=num_envs),
-                    seed=cfg.seed,
-                    progress=False,
-                )
-                row = m | ev.as_dict()
-            rows.append(row)
+    settings = EvalSettings(episodes=n, num_envs=num_envs)
+    rows = [row for cfg in configs for row in reevaluate_run(cfg.output_dir, cfg.scene, settings, seed=cfg.seed)]
     print_rows(rows)
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     png = plot_runs([path], path.with_name(f"dagger_vs_bc_reeval_{n}.png"), title=title)
     print(f"re-evaluation: {path}; plot: {png}")
-
 
 if __name__ == "__main__":
     main()

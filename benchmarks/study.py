@@ -179,8 +179,8 @@ def run_job(job: Job) -> list[dict]:
     import torch
 
     from lerobot_dagger.config import EvalSettings
-    from lerobot_dagger.evaluate import evaluate
-    from lerobot_dagger.loop import load_config, read_progress, run
+    from lerobot_dagger.loop import load_config, run
+    from lerobot_dagger.reevaluation import reevaluate_run
     from lerobot_dagger.strategies import strategy_from_spec
 
     torch.set_num_threads(job.threads)
@@ -190,27 +190,17 @@ def run_job(job: Job) -> list[dict]:
     cfg.strategy = strategy_from_spec(job.strategy, cfg.strategy)
     cfg.resume = out.exists()
     run(cfg)
-    checkpoints = read_progress(out)["checkpoints"]
-    cache = out / f"reeval_{job.reeval_episodes}.jsonl"
-    evaluated = {r["checkpoint"]: r for r in map(json.loads, cache.read_text().splitlines())} if cache.exists() else {}
     rows, totals = [], dict.fromkeys(("expert_steps", "context_switches", "interventions"), 0)
-    for m in sorted(map(json.loads, (out / "metrics.jsonl").read_text().splitlines()), key=lambda m: m["round"]):
-        checkpoint = checkpoints[str(m["round"])]
-        if checkpoint not in evaluated:
-            ev = evaluate(checkpoint, cfg.scene, EvalSettings(episodes=job.reeval_episodes, num_envs=job.reeval_envs),
-                          seed=job.seed, progress=False)
-            evaluated[checkpoint] = {"checkpoint": checkpoint, **ev.as_dict()}
-            with cache.open("a") as f:  # appended as it goes: a killed job keeps what it evaluated
-                f.write(json.dumps(evaluated[checkpoint]) + "\n")
+    settings = EvalSettings(episodes=job.reeval_episodes, num_envs=job.reeval_envs)
+    for m in reevaluate_run(out, cfg.scene, settings, seed=job.seed):
         for key, source in (("expert_steps", "expert_time_steps"), ("context_switches", "context_switches"),
                             ("interventions", "interventions")):
             totals[key] += m.get(source) or 0
-        ev = evaluated[checkpoint]
         rows.append({"task": job.task, "arm": job.arm, "strategy": job.strategy, "seed": job.seed,
                      "round": m["round"], "expert_labels": m["cumulative_expert_labels"],
                      "expert_cost": round(m["cumulative_expert_cost"], 3), **totals,
-                     **{k: ev[k] for k in ("success_rate", "success_ci_low", "success_ci_high", "n_eval_episodes")},
-                     "checkpoint": checkpoint})
+                     **{k: m[k] for k in ("success_rate", "success_ci_low", "success_ci_high", "n_eval_episodes")},
+                     "checkpoint": m["checkpoint"]})
     job.done_file.write_text(json.dumps({"job": asdict(job), "rows": rows,
                                          "seconds": round(time.perf_counter() - t0, 1)}, indent=1))
     return rows

@@ -311,3 +311,30 @@ def test_a_run_resumed_under_a_gated_strategy_fits_the_missing_gate(tiny_run, tm
     table = read_episode_table(out / "dataset")
     extras = [json.loads(e) for e in table[table.dagger_round == 2]["extra"]]
     assert {e["gate_hash"] for e in extras} == {bundle_hash(progress["gates"]["1"])}
+
+
+def test_reevaluation_evaluates_each_round_once_and_resumes_from_its_cache(tiny_run):
+    """Every round's checkpoint on more held-out seeds, in round order, cached in the run's folder; a second call
+    evaluates nothing again, and a cache cut short (a killed benchmark) is completed with the missing round only."""
+    from lerobot_dagger.config import EvalSettings
+    from lerobot_dagger.evaluate import eval_seeds, evaluate
+    from lerobot_dagger.reevaluation import reevaluate_run, reevaluation_cache
+
+    cfg = tiny_run_config(tiny_run)
+    settings = EvalSettings(episodes=3)
+    rows = reevaluate_run(tiny_run, cfg.scene, settings, seed=cfg.seed)
+    checkpoints = read_progress(tiny_run)["checkpoints"]
+    assert [r["round"] for r in rows] == [0, 1] and [r["checkpoint"] for r in rows] == [checkpoints["0"],
+                                                                                       checkpoints["1"]]
+    assert all(r["n_eval_episodes"] == 3 for r in rows)
+    metrics = [json.loads(line) for line in (tiny_run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["cumulative_expert_labels"] for r in rows] == [m["cumulative_expert_labels"] for m in metrics]
+    direct = evaluate(checkpoints["1"], cfg.scene, settings, seed=cfg.seed, progress=False)
+    assert rows[1]["eval_successes"] == direct.successes and direct.seeds == tuple(eval_seeds(cfg.seed, 3))
+    cache = reevaluation_cache(tiny_run, 3)
+    lines = cache.read_text().splitlines()
+    assert len(lines) == 2 and reevaluate_run(tiny_run, cfg.scene, settings, seed=cfg.seed) == rows
+    assert cache.read_text().splitlines() == lines  # nothing evaluated again
+    cache.write_text(lines[0] + "\n")
+    assert reevaluate_run(tiny_run, cfg.scene, settings, seed=cfg.seed) == rows
+    assert cache.read_text().splitlines() == lines
