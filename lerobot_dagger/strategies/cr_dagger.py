@@ -34,14 +34,20 @@ from lerobot_dagger.strategies.hg_dagger import HGDAggerConfig, HGDAggerStrategy
 @StrategyConfig.register_subclass("cr_dagger")
 @dataclass
 class CRDAggerConfig(HGDAggerConfig):
-    # Engage when ||policy - expert|| exceeds this for `window` steps (HG-DAgger's gate, an earlier trigger).
+    # Push when ||policy - expert|| (rad / normalized gripper) exceeds this for `window` steps (HG-DAgger's gate,
+    # triggered earlier: at the first sign of drift).
     threshold: float = 0.1
+    # Consecutive steps above `threshold` before the pushing starts.
     window: int = 2
+    # Stop pushing when the distance stays below this for `release_window` steps (<= threshold).
     release_threshold: float = 0.05
+    # Consecutive steps below `release_threshold` before the pushing stops.
     release_window: int = 5
+    # The fewest steps of pushing before it may stop.
     min_takeover_steps: int = 0
-    # The largest push per arm joint (rad) and per gripper (normalized opening, 0..1) in one step.
+    # The largest push on an arm joint in one step (rad).
     max_joint_push: float = 0.05
+    # The largest push on a gripper in one step (normalized opening, 0..1).
     max_gripper_push: float = 0.2
 
     def validate(self) -> None:
