@@ -10,7 +10,9 @@ Every DAgger dataset holds, per frame (besides LeRobot's default `timestamp`, `f
 | observation.environment_state | float32 | (7,)/(14,) | object poses, only if recorded                            |
 | observation.images.<c> | video   | (H,W,3)| camera `c`, only if recorded                                         |
 | action                 | float32 | (14,)  | the training label: expert/human action where given, else executed  |
+|                        |         |        | (`cr_dagger`: the learner's action + the expert's bounded push)      |
 | intervention           | bool    | (1,)   | True where the expert/human was in control (LeRobot's own name/spec) |
+|                        |         |        | or pushed the learner's action (`cr_dagger`)                         |
 | control_source         | int64   | (1,)   | `ControlSource` of the executed action                               |
 | expert_labeled         | bool    | (1,)   | `action` is an expert label (also when the policy acted, β-DAgger)   |
 | policy_action          | float32 | (14,)  | what the learner proposed (NaN where no learner ran, e.g. demos)     |
