@@ -6,9 +6,9 @@ The recorded correction is the executed action (nominal + delta); a residual hea
 delta (`--train.mode=residual`: target = action − base action on `intervention` frames, zero elsewhere).
 
 Simulated here with the expert as the operator. The gate is HG-DAgger's (`hg_dagger`: ‖π(s) − π*(s)‖ above
-`threshold` for `window` steps engages, below `release_threshold` for `release_window` steps releases), with a
-lower default threshold (the first sign of drift, not a failure about to happen). While engaged, the executed action
-is the learner's proposal plus the expert's correction clipped per dimension::
+`threshold` for `window` steps engages, below `release_threshold` for `release_window` steps releases), with
+lower default thresholds (the first sign of drift, not a failure about to happen) and no minimum duration. While
+engaged, the executed action is the learner's proposal plus the expert's correction clipped per dimension::
 
     push = clip(π*(s) − π(s), −max_push, +max_push)     # max_joint_push (rad) on joints, max_gripper_push on grippers
     executed = label = π(s) + push                       # control_source=corrected, intervention, correction
@@ -34,21 +34,11 @@ from lerobot_dagger.strategies.hg_dagger import HGDAggerConfig, HGDAggerStrategy
 @StrategyConfig.register_subclass("cr_dagger")
 @dataclass
 class CRDAggerConfig(HGDAggerConfig):
-    # Push when ||policy - expert|| (rad / normalized gripper) exceeds this for `window` steps (HG-DAgger's gate,
-    # triggered earlier: at the first sign of drift).
-    threshold: float = 0.1
-    # Consecutive steps above `threshold` before the pushing starts.
-    window: int = 2
-    # Stop pushing when the distance stays below this for `release_window` steps (<= threshold).
-    release_threshold: float = 0.05
-    # Consecutive steps below `release_threshold` before the pushing stops.
-    release_window: int = 5
-    # The fewest steps of pushing before it may stop.
-    min_takeover_steps: int = 0
-    # The largest push on an arm joint in one step (rad).
-    max_joint_push: float = 0.05
-    # The largest push on a gripper in one step (normalized opening, 0..1).
-    max_gripper_push: float = 0.2
+    threshold: float = 0.1  # Push once ||policy - expert|| exceeded this for `window` steps (drift's first sign).
+    release_threshold: float = 0.05  # Stop once it stayed below this (<= threshold) for `release_window` steps.
+    min_takeover_steps: int = 0  # The fewest steps of pushing before it may stop.
+    max_joint_push: float = 0.05  # The largest push on an arm joint in one step (rad).
+    max_gripper_push: float = 0.2  # The largest push on a gripper in one step (normalized opening, 0..1).
 
     def validate(self) -> None:
         super().validate()
