@@ -207,3 +207,23 @@ def test_a_residual_on_a_diffusion_base(dataset_root, tmp_path):
     obs = {"observation.state": torch.zeros(1, 14), "observation.environment_state": torch.zeros(1, 7)}
     actions = [policy.select_action(dict(obs)) for _ in range(7)]  # a new composite chunk after 5 steps
     assert all(a.shape == (1, 14) and torch.isfinite(a).all() for a in actions)
+
+
+def test_the_heads_functional_forward_equals_its_modules_in_sequence():
+    """`ResidualMLP` skips the modules' call overhead (and eval-mode dropout), not their function."""
+    from lerobot_dagger.policies.residual.modeling_residual import residual_mlp
+
+    head = residual_mlp(12, [16, 16], 10, dropout=0.1)
+    for layer in head:  # a non-zero output layer, so the comparison sees every layer
+        if isinstance(layer, torch.nn.Linear):
+            torch.nn.init.normal_(layer.weight)
+    x = torch.randn(4, 12)
+    as_modules = torch.nn.Sequential(*head)
+    for training in (False, True):
+        head.train(training)
+        torch.manual_seed(0)
+        ours = head(x)
+        torch.manual_seed(0)
+        torch.testing.assert_close(ours, as_modules(x))
+    head.eval()
+    torch.testing.assert_close(head(x[0]), as_modules(x[0]))  # an unbatched input takes the linear path

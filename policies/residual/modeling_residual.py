@@ -33,18 +33,20 @@ from lerobot_dagger.schema import INTERVENTION, OBS_EFFORT
 
 
 class ResidualMLP(nn.Sequential):
-    """Linear / GELU / Dropout layers applied through their functional forms: the same parameters and state dict as
-    the `nn.Sequential` of those modules, without the per-module call overhead (about half of a small head's
-    inference time on CPU, where the head runs once per composite chunk)."""
+    """Linear / GELU / Dropout layers applied through their functional forms: the same parameters, state dict and
+    outputs as the `nn.Sequential` of those modules, without the per-module call overhead, and without dropout's
+    call in eval mode (together about half of a small head's inference time on CPU, where the head runs once per
+    composite chunk). The GELUs use the tanh approximation (a quarter of the exact one's time on CPU)."""
 
     def forward(self, x: Tensor) -> Tensor:
         for layer in self:
             if isinstance(layer, nn.Linear):
-                x = nn.functional.linear(x, layer.weight, layer.bias)
+                x = torch.addmm(layer.bias, x, layer.weight.t()) if x.ndim == 2 else nn.functional.linear(
+                    x, layer.weight, layer.bias)
             elif isinstance(layer, nn.GELU):
-                x = nn.functional.gelu(x)
-            else:
-                x = nn.functional.dropout(x, layer.p, self.training)
+                x = nn.functional.gelu(x, approximate=layer.approximate)
+            elif self.training:
+                x = nn.functional.dropout(x, layer.p, True)
         return x
 
 
@@ -52,7 +54,7 @@ def residual_mlp(in_dim: int, hidden: list[int], out_dim: int, dropout: float) -
     """MLP with GELU and dropout after every hidden layer; the output layer starts at zero (composite = base)."""
     layers, width = [], in_dim
     for h in hidden:
-        layers += [nn.Linear(width, h), nn.GELU(), nn.Dropout(dropout)]
+        layers += [nn.Linear(width, h), nn.GELU(approximate="tanh"), nn.Dropout(dropout)]
         width = h
     out = nn.Linear(width, out_dim)
     nn.init.zeros_(out.weight)
@@ -105,6 +107,8 @@ class ResidualPolicy(PreTrainedPolicy):
             raise ConfigError(f"the base at {config.base_path} has no state / environment-state input for the head")
         self.action_dim = base_cfg.output_features[ACTION].shape[0]
         self.register_buffer("action_std", _action_std(base.preprocessor), persistent=False)
+        # The head's output in base-std units → tanh's argument of the soft cap, in one multiplication.
+        self.register_buffer("cap_scale", self.action_std / config.max_residual, persistent=False)
         in_dim = sum(base_cfg.input_features[k].shape[0] for k in self.vector_keys)
         if config.use_effort:
             in_dim += self._effort_normalization(config, dataset_stats)
@@ -169,8 +173,8 @@ class ResidualPolicy(PreTrainedPolicy):
         parts = [p[:, -1] if p.ndim == 3 else p for p in parts]  # the current step of an observation window
         if cfg.use_base_action:
             parts.append((base_chunk[:, : cfg.horizon] / self.action_std).flatten(1))
-        out = self.head(torch.cat(parts, dim=-1)).view(-1, cfg.horizon, self.action_dim) * self.action_std
-        return cfg.max_residual * torch.tanh(out / cfg.max_residual)
+        out = self.head(torch.cat(parts, dim=-1)).view(-1, cfg.horizon, self.action_dim)
+        return cfg.max_residual * torch.tanh(out * self.cap_scale)  # max_residual * tanh(out * std / max_residual)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         cfg = self.config
