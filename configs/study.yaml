@@ -19,8 +19,9 @@ arms:
   - {name: lazy_dagger_query, strategy: "lazy_dagger_query:fraction=0.2"}
   - {name: stagger, strategy: stagger}
   - {name: warm_stagger, strategy: warm_stagger}
-  # CR-DAgger's residual head on the frozen round-0 policy, trained on HG-DAgger's corrections
-  - {name: residual, strategy: hg_dagger, overrides: ["--train.mode=residual", "--train.residual.type=act_residual"]}
+  # CR-DAgger: its operator's bounded pushes on the executing round-0 policy, a residual head on it trained on them
+  - {name: residual, strategy: "cr_dagger:window=2",
+     overrides: ["--train.mode=residual", "--train.residual.type=act_residual"]}
 reeval_episodes: 200
 reeval_envs: 1
 threads: 1
