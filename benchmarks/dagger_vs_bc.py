@@ -133,5 +133,6 @@ def reevaluate(configs, n: int, path: Path, *, title: str, num_envs: int = 1) ->
     png = plot_runs([path], path.with_name(f"dagger_vs_bc_reeval_{n}.png"), title=title)
     print(f"re-evaluation: {path}; plot: {png}")
 
+
 if __name__ == "__main__":
     main()

@@ -7,7 +7,7 @@ One step of an episode (see `run_episode`)::
     propose = learner.act(obs)                       # the learner's proposal (skipped for pure demos)
     d      = strategy.decide(propose, label)         # who acts, is it a label, gate score, segment
     exec   = strategy.execute(d, propose, label)     # the expert's action if it acts, else the proposal
-    frame  = obs + {action: (d.label or label) if d.labeled else exec, provenance...}   # d.label: cr_dagger
+    frame  = obs + {action: label if d.labeled else exec, provenance...}   # label: d.label where given (cr_dagger)
     obs    = env.step(exec)
 
 Action chunking on a handover: whenever control passes between learner and expert (either way) the learner's

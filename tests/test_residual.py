@@ -89,7 +89,7 @@ def test_cr_dagger_rounds_record_bounded_pushes_on_the_executing_base(residual_r
              (schema.ACTION, schema.EXECUTED_ACTION, schema.POLICY_ACTION, schema.EXPERT_ACTION)}
     np.testing.assert_array_equal(stack[schema.ACTION], stack[schema.EXECUTED_ACTION])
     push = stack[schema.ACTION] - stack[schema.POLICY_ACTION]
-    bound = CRDAggerConfig().push_bound(14)
+    bound = CRDAggerConfig().push_bound()
     assert np.all(np.abs(push) <= bound + 1e-6)
     wanted = stack[schema.EXPERT_ACTION] - stack[schema.POLICY_ACTION]
     np.testing.assert_allclose(push, np.clip(wanted, -bound, bound), atol=1e-6)

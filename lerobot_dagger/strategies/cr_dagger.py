@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lerobot_dagger.schema import ARM_JOINT_DIMS, GRIPPER_DIMS, ControlSource, Segment
+from lerobot_dagger.schema import ACTION_DIM, ARM_JOINT_DIMS, GRIPPER_DIMS, ControlSource, Segment
 from lerobot_dagger.strategies.base import Decision, StrategyConfig, register_strategy, require
 from lerobot_dagger.strategies.hg_dagger import HGDAggerConfig, HGDAggerStrategy
 
@@ -46,9 +46,9 @@ class CRDAggerConfig(HGDAggerConfig):
             value = getattr(self, name)
             require(math.isfinite(value) and value > 0, f"strategy.{name} must be > 0, got {value}")
 
-    def push_bound(self, dim: int) -> np.ndarray:
-        """(dim,) per-dimension bound of a push (joints `max_joint_push`, grippers `max_gripper_push`)."""
-        bound = np.empty(dim, dtype=np.float64)
+    def push_bound(self) -> np.ndarray:
+        """(14,) per-dimension bound of a push (joints `max_joint_push`, grippers `max_gripper_push`)."""
+        bound = np.empty(ACTION_DIM, dtype=np.float64)
         bound[ARM_JOINT_DIMS] = self.max_joint_push
         bound[list(GRIPPER_DIMS)] = self.max_gripper_push
         return bound
@@ -57,6 +57,10 @@ class CRDAggerConfig(HGDAggerConfig):
 @register_strategy(CRDAggerConfig)
 class CRDAggerStrategy(HGDAggerStrategy):
     config: CRDAggerConfig
+
+    def __init__(self, config: CRDAggerConfig, round_index: int, gate=None):
+        super().__init__(config, round_index, gate)
+        self.bound = config.push_bound()  # once per round, not per step
 
     def reset(self, rng):
         super().reset(rng)
@@ -69,10 +73,9 @@ class CRDAggerStrategy(HGDAggerStrategy):
             return gate
         proposal = np.asarray(policy_action, dtype=np.float64)
         wanted = np.asarray(expert_action, dtype=np.float64) - proposal
-        bound = self.config.push_bound(len(proposal))
-        push = np.clip(wanted, -bound, bound)
+        push = np.clip(wanted, -self.bound, self.bound)
         self.pushes += 1
-        self.clipped += int(np.any(np.abs(wanted) > bound))
+        self.clipped += int(np.any(np.abs(wanted) > self.bound))
         corrected = (proposal + push).astype(np.asarray(policy_action).dtype)
         return Decision(ControlSource.CORRECTED, labeled=True, intervention=True, gate_score=gate.gate_score,
                         segment=Segment.CORRECTION, label=corrected)
