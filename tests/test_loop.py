@@ -228,19 +228,39 @@ def test_stock_lerobot_eval_runs_our_env_and_checkpoints(tiny_run, tmp_path):
     assert info["overall"]["n_episodes"] == 1
 
 
-def test_insertion_preset_runs_end_to_end_at_tiny_size(tmp_path):
-    """The measured insertion setting (expert options, post-success steps, strategy, view) runs through the loop."""
-    overrides = ["--scene.episode_length=15", "--initial_demos=1", "--rounds=1", "--episodes_per_round=1",
-                 "--eval.episodes=1", "--train.steps=2", "--train.round_steps=1", "--train.batch_size=4",
-                 "--policy.dim_model=32", "--policy.dim_feedforward=64", "--policy.n_heads=2",
-                 "--policy.n_encoder_layers=1", "--policy.n_vae_encoder_layers=1", "--policy.chunk_size=5",
-                 "--policy.n_action_steps=5", f"--output_dir={tmp_path / 'ins'}"]
-    cfg = load_config(Path(__file__).resolve().parents[1] / "configs/insertion_cpu.yaml", overrides)
+_TINY_RUN = ["--scene.episode_length=15", "--initial_demos=1", "--rounds=1", "--episodes_per_round=1",
+             "--eval.episodes=1", "--eval.num_envs=1", "--collection.num_envs=1", "--train.steps=2",
+             "--train.round_steps=1", "--train.batch_size=4", "--train.num_workers=0", "--policy.device=cpu"]
+_TINY_POLICY = {
+    "act": ["--policy.dim_model=32", "--policy.dim_feedforward=64", "--policy.n_heads=2", "--policy.n_encoder_layers=1",
+            "--policy.n_decoder_layers=1", "--policy.n_vae_encoder_layers=1", "--policy.chunk_size=5",
+            "--policy.n_action_steps=5", "--policy.pretrained_backbone_weights=null"],
+    "diffusion": ["--policy.horizon=8", "--policy.n_action_steps=4", "--policy.drop_n_last_frames=3",
+                  "--policy.down_dims=[16,32]", "--policy.diffusion_step_embed_dim=16", "--policy.n_groups=4"],
+}
+_PRESETS = sorted(p.name for p in (Path(__file__).resolve().parents[1] / "configs").glob("*.yaml")
+                  if not p.name.startswith(("study", "demo")))
+
+
+@pytest.mark.parametrize("preset", _PRESETS)
+def test_every_preset_runs_end_to_end_at_tiny_size(tmp_path, preset):
+    """Each shipped preset (its scene, cameras, expert options, post-success steps, strategy, view, policy type)
+    runs through the loop with its sizes shrunk; the GPU ones on CPU, without downloading backbone weights."""
+    path = Path(__file__).resolve().parents[1] / "configs" / preset
+    policy_type = load_config(path).policy.type
+    scene = ["--scene.observation_height=48", "--scene.observation_width=64"] if "gpu" in preset else []
+    cfg = load_config(path, [*_TINY_RUN, *_TINY_POLICY[policy_type], *scene, f"--output_dir={tmp_path / 'run'}"])
     out = run(cfg)
     table = read_episode_table(out / "dataset")
     assert round_table(table)["episodes"].tolist() == [1, 1]
-    assert table["task"].unique().tolist() == ["Insert the peg into the socket"]
+    task = {"insertion": "Insert the peg into the socket"}.get(cfg.scene.task)
+    if task is not None:
+        assert table["task"].unique().tolist() == [task]
     assert [json.loads(line)["round"] for line in (out / "metrics.jsonl").read_text().splitlines()] == [0, 1]
+    info = json.loads((out / "dataset" / "meta" / "info.json").read_text())
+    cameras = [k for k in info["features"] if k.startswith("observation.images.")]
+    assert cameras == ([f"observation.images.{c}" for c in cfg.scene.cameras]
+                       if cfg.scene.obs_type != "state" else [])
 
 
 def _gated(name: str):
