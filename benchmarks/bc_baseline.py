@@ -5,8 +5,9 @@ What it does (nothing else):
      (seeds `collection_seed(cfg.seed, 0, i)`, the same seeds as round 0 of `lerobot-dagger run`; an existing
      dataset with those episodes is reused, see `collect_round`);
   2. trains the preset's `policy` with its `train` settings (steps, batch size, LR scheduler, relative actions)
-     from scratch through `lerobot_dagger.training.train_policy` (LeRobot's trainer), view mode "all" (every
-     demo frame is an expert label, so "labels"/"weighted" would select the same frames);
+     from scratch through `lerobot_dagger.training.train_policy` (LeRobot's trainer), the preset's view with mode
+     "all" (every demo frame is an expert label, so "labels"/"weighted" would select the same frames; the view's
+     other settings, e.g. `--overrides=--train.view.<field>=...`, are kept);
   3. evaluates the final checkpoint on `--eval-episodes` held-out seeds (`eval_seeds(cfg.seed, M)`, disjoint from
      every collection seed) and prints the success rate with its Wilson 95% interval.
 
@@ -51,7 +52,7 @@ def main() -> int:
     import torch
 
     from lerobot_dagger.collection import collect_round, collection_seed
-    from lerobot_dagger.config import EvalSettings, TrainingViewConfig
+    from lerobot_dagger.config import EvalSettings
     from lerobot_dagger.evaluate import evaluate
     from lerobot_dagger.loop import load_config
     from lerobot_dagger.training import train_policy
@@ -90,7 +91,7 @@ def main() -> int:
 
     # A fresh folder per call: two runs started in the same second must not share (and overwrite) a checkpoint.
     out = Path(tempfile.mkdtemp(prefix="train_", dir=work)) / "run"
-    settings = dataclasses.replace(cfg.train, view=TrainingViewConfig(mode="all"))
+    settings = dataclasses.replace(cfg.train, view=dataclasses.replace(cfg.train.view, mode="all"))
     res = train_policy(
         demos, repo_id="local/bc_baseline_demos", policy=p, output_dir=out, settings=settings, seed=cfg.seed
     )

@@ -39,12 +39,12 @@ def demo_rounds(demos: list[int]) -> list[tuple[int, int]]:
 def run_job(cfg, config_path: Path, seed: int, n_demos: int, rounds: list[int], demos_root: Path, out: Path,
             eval_episodes: int) -> dict:
     """Train on the first `n_demos` demos (rounds `rounds`) and evaluate; returns the result row."""
-    from lerobot_dagger.config import EvalSettings, TrainingViewConfig
+    from lerobot_dagger.config import EvalSettings
     from lerobot_dagger.evaluate import evaluate
     from lerobot_dagger.training import train_policy
 
     t0 = time.perf_counter()
-    settings = dataclasses.replace(cfg.train, view=TrainingViewConfig(mode="all"))
+    settings = dataclasses.replace(cfg.train, view=dataclasses.replace(cfg.train.view, mode="all"))
     res = train_policy(demos_root, policy=cfg.policy, output_dir=out, settings=settings, rounds=rounds, seed=seed,
                        repo_id=f"local/{demos_root.parent.name}")
     ev = evaluate(str(res.checkpoint_dir), cfg.scene, EvalSettings(episodes=eval_episodes), seed=seed, progress=False)
