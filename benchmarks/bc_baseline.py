@@ -47,7 +47,6 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = ap.parse_args()
 
-    import dataclasses
 
     import torch
 
@@ -91,7 +90,7 @@ def main() -> int:
 
     # A fresh folder per call: two runs started in the same second must not share (and overwrite) a checkpoint.
     out = Path(tempfile.mkdtemp(prefix="train_", dir=work)) / "run"
-    settings = dataclasses.replace(cfg.train, view=dataclasses.replace(cfg.train.view, mode="all"))
+    settings = cfg.train.with_view(mode="all")
     res = train_policy(
         demos, repo_id="local/bc_baseline_demos", policy=p, output_dir=out, settings=settings, seed=cfg.seed
     )

@@ -19,7 +19,6 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import time
@@ -44,7 +43,7 @@ def run_job(cfg, config_path: Path, seed: int, n_demos: int, rounds: list[int], 
     from lerobot_dagger.training import train_policy
 
     t0 = time.perf_counter()
-    settings = dataclasses.replace(cfg.train, view=dataclasses.replace(cfg.train.view, mode="all"))
+    settings = cfg.train.with_view(mode="all")
     res = train_policy(demos_root, policy=cfg.policy, output_dir=out, settings=settings, rounds=rounds, seed=seed,
                        repo_id=f"local/{demos_root.parent.name}")
     ev = evaluate(str(res.checkpoint_dir), cfg.scene, EvalSettings(episodes=eval_episodes), seed=seed, progress=False)

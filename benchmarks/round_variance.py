@@ -71,8 +71,7 @@ def main() -> None:
         for seed in args.seeds:
             if (str(args.run), args.round, seed, view) in done:
                 continue
-            variant = dataclasses.replace(
-                cfg, train=dataclasses.replace(cfg.train, view=dataclasses.replace(cfg.train.view, mode=view)))
+            variant = dataclasses.replace(cfg, train=cfg.train.with_view(mode=view))
             train_dir = args.out / f"{args.run.name}_r{args.round}_{view}_s{seed}"
             if train_dir.exists():  # an unfinished training (killed): start it again
                 shutil.rmtree(train_dir)

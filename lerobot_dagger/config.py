@@ -9,7 +9,7 @@ accepted, and is called before anything is written.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from lerobot.configs.policies import PreTrainedConfig
@@ -325,6 +325,10 @@ class TrainSettings:
             "an integer >= 0",
         )
         _require(_is_int(self.log_freq) and self.log_freq >= 1, "train.log_freq", self.log_freq, "an integer >= 1")
+
+    def with_view(self, **changes) -> TrainSettings:
+        """A copy whose `view` has `changes` (e.g. `mode="all"`) and keeps its other fields."""
+        return replace(self, view=replace(self.view, **changes))
 
     def steps_for(self, warm_started: bool) -> int:
         """Optimizer steps of a round >= 1 under "finetune" / "residual" (`warm_started`) or from scratch."""

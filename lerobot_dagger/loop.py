@@ -218,9 +218,8 @@ def round_training(cfg: RunConfig, r: int, checkpoint: str | None, base: str | N
     if train.mode == "finetune":
         return dict(policy=cfg.policy, settings=train, rounds=list(range(r + 1)), init_from=checkpoint)
     residual = dataclasses.replace(train.residual, base_path=str(base), base_files={}, device=cfg.policy.device)
-    view = dataclasses.replace(train.view, mode="all_weighted", recency_decay=None)
-    settings = dataclasses.replace(train, steps=train.steps_for(True), scheduler=None, relative_actions=False,
-                                   view=view)
+    settings = dataclasses.replace(train.with_view(mode="all_weighted", recency_decay=None),
+                                   steps=train.steps_for(True), scheduler=None, relative_actions=False)
     return dict(policy=residual, settings=settings, rounds=list(range(1, r + 1)), init_from=None)
 
 

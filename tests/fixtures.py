@@ -139,6 +139,13 @@ def data_frames(root: Path) -> pd.DataFrame:
 
 
 # ---------------------------------------------------------------------------------------- tiny policies, runs
+#: `tiny_act` as command-line overrides of a preset's or a CLI's `--policy.*` (ACT).
+TINY_ACT_ARGS = ["--policy.dim_model=32", "--policy.n_heads=2", "--policy.dim_feedforward=64",
+                 "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1", "--policy.n_vae_encoder_layers=1",
+                 "--policy.chunk_size=5", "--policy.n_action_steps=5", "--policy.device=cpu",
+                 "--policy.pretrained_backbone_weights=null"]
+
+
 def tiny_act(**overrides):
     """A tiny state-observation ACT (trains a few steps in seconds on CPU)."""
     from lerobot.policies.act.configuration_act import ACTConfig

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fixtures import PLAIN_FEATURES, env_episodes, plain_dataset, resumed_dataset
+from fixtures import PLAIN_FEATURES, TINY_ACT_ARGS, env_episodes, plain_dataset, resumed_dataset
 
 from lerobot_dagger import cli
 from lerobot_dagger.dataset_lock import lock_path
@@ -18,9 +18,7 @@ from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.provenance import read_episode_table, round_table
 
 BIN = Path(sys.executable).parent
-TINY_ACT = ["--policy.type=act", "--policy.dim_model=32", "--policy.n_heads=2", "--policy.dim_feedforward=64",
-            "--policy.n_encoder_layers=1", "--policy.n_vae_encoder_layers=1", "--policy.chunk_size=5",
-            "--policy.n_action_steps=5", "--policy.device=cpu", "--policy.pretrained_backbone_weights=null"]
+TINY_ACT = ["--policy.type=act", *TINY_ACT_ARGS]
 
 
 def _json_out(capsys) -> dict:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fixtures import data_frames, read_entities, tiny_run_config
+from fixtures import TINY_ACT_ARGS, data_frames, read_entities, tiny_run_config
 
 from lerobot_dagger import schema
 from lerobot_dagger.collection import collect_round, collection_seed
@@ -230,13 +230,12 @@ def test_stock_lerobot_eval_runs_our_env_and_checkpoints(tiny_run, tmp_path):
 
 _TINY_RUN = ["--scene.episode_length=15", "--initial_demos=1", "--rounds=1", "--episodes_per_round=1",
              "--eval.episodes=1", "--eval.num_envs=1", "--collection.num_envs=1", "--train.steps=2",
-             "--train.round_steps=1", "--train.batch_size=4", "--train.num_workers=0", "--policy.device=cpu"]
+             "--train.round_steps=1", "--train.batch_size=4", "--train.num_workers=0"]
 _TINY_POLICY = {
-    "act": ["--policy.dim_model=32", "--policy.dim_feedforward=64", "--policy.n_heads=2", "--policy.n_encoder_layers=1",
-            "--policy.n_decoder_layers=1", "--policy.n_vae_encoder_layers=1", "--policy.chunk_size=5",
-            "--policy.n_action_steps=5", "--policy.pretrained_backbone_weights=null"],
+    "act": TINY_ACT_ARGS,
     "diffusion": ["--policy.horizon=8", "--policy.n_action_steps=4", "--policy.drop_n_last_frames=3",
-                  "--policy.down_dims=[16,32]", "--policy.diffusion_step_embed_dim=16", "--policy.n_groups=4"],
+                  "--policy.down_dims=[16,32]", "--policy.diffusion_step_embed_dim=16", "--policy.n_groups=4",
+                  "--policy.device=cpu"],
 }
 _PRESETS = sorted(p.name for p in (Path(__file__).resolve().parents[1] / "configs").glob("*.yaml")
                   if not p.name.startswith(("study", "demo")))
