@@ -19,7 +19,9 @@ policy:
   n_heads: 4
   n_encoder_layers: 2
   n_decoder_layers: 1
-  n_vae_encoder_layers: 2
+  # No CVAE: on the scripted expert's unimodal demos its posterior collapses (README, Benchmarks); without it a
+  # training step takes half the time at the same success.
+  use_vae: false
   chunk_size: 20
   n_action_steps: 10
   optimizer_lr: 0.001

@@ -1,6 +1,7 @@
 # Insertion, state observations, a small ACT on CPU (2 cores): 4 rounds of HG-DAgger after 20 demos.
-# The transfer-cube preset's policy and training, with consistent grasp labels and 5 post-success steps (insertion's
-# expert lets go right after success). BC on 50 demos does not learn insertion yet (README, Benchmarks).
+# The transfer-cube preset's policy, with consistent grasp labels and 5 post-success steps (insertion's expert lets
+# go right after success), trained 10x longer: at 3000 steps BC on 50 demos is 0.5%, at 30000 19.5% (README,
+# Benchmarks, "Insertion: training length").
 output_dir: outputs/insertion_cpu
 scene:
   task: insertion
@@ -23,7 +24,9 @@ policy:
   n_heads: 4
   n_encoder_layers: 2
   n_decoder_layers: 1
-  n_vae_encoder_layers: 2
+  # No CVAE: on the scripted expert's unimodal demos its posterior collapses (README, Benchmarks); without it a
+  # training step takes half the time at the same success.
+  use_vae: false
   chunk_size: 20
   n_action_steps: 10
   optimizer_lr: 0.001
@@ -44,7 +47,7 @@ strategy:
   release_window: 5
   min_takeover_steps: 10
 train:
-  steps: 3000
+  steps: 30000
   batch_size: 32
   mode: finetune
   # Cosine decay from the policy's optimizer_lr (peak_lr = optimizer_lr) to decay_lr; warm-started rounds with
@@ -52,10 +55,10 @@ train:
   scheduler:
     type: cosine_decay_with_warmup
     num_warmup_steps: 100
-    num_decay_steps: 3000
+    num_decay_steps: 30000
     peak_lr: 0.001
     decay_lr: 1.0e-05
-  round_steps: 1500
+  round_steps: 15000
   log_freq: 200
   # Every expert label once, uniformly (HG-DAgger's aggregate): the weighted view's onset oversampling grows with
   # the aggregate and pulled later rounds below earlier ones (README, "HG-DAgger's fallback").

@@ -355,7 +355,8 @@ def default_policy() -> PreTrainedConfig:
     """The small state-observation ACT the CPU presets measured (`configs/transfer_cube_cpu.yaml`).
 
     ACT's default normalization mapping has no "ENV" entry, so object poses (metres, std ~5 cm) would reach the
-    network unnormalized next to unit-variance joints; they are mapped to MEAN_STD here.
+    network unnormalized next to unit-variance joints; they are mapped to MEAN_STD here. No CVAE: on scripted
+    demonstrations its posterior collapses, and without it a training step takes half the time.
     """
     from lerobot.configs.types import NormalizationMode
     from lerobot.policies.act.configuration_act import ACTConfig
@@ -366,7 +367,7 @@ def default_policy() -> PreTrainedConfig:
         n_heads=4,
         n_encoder_layers=2,
         n_decoder_layers=1,
-        n_vae_encoder_layers=2,
+        use_vae=False,
         chunk_size=20,
         n_action_steps=10,
         optimizer_lr=1e-3,

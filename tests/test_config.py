@@ -98,6 +98,6 @@ def test_the_default_policy_is_the_presets_act():
     ours = default_policy()
     for field in (
         "dim_model", "dim_feedforward", "n_heads", "n_encoder_layers", "n_decoder_layers", "chunk_size",
-        "n_action_steps", "optimizer_lr", "normalization_mapping", "pretrained_backbone_weights"
+        "n_action_steps", "optimizer_lr", "normalization_mapping", "pretrained_backbone_weights", "use_vae",
     ):
         assert getattr(ours, field) == getattr(default, field), field
