@@ -47,7 +47,6 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = ap.parse_args()
 
-
     import torch
 
     from lerobot_dagger.collection import collect_round, collection_seed

@@ -19,8 +19,7 @@ policy:
   n_heads: 4
   n_encoder_layers: 2
   n_decoder_layers: 1
-  # No CVAE: on the scripted expert's unimodal demos its posterior collapses (README, Benchmarks); without it a
-  # training step takes half the time at the same success.
+  # No CVAE: its posterior collapses on the scripted expert's unimodal demos (README, "ACT without its CVAE").
   use_vae: false
   chunk_size: 20
   n_action_steps: 10

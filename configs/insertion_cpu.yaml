@@ -1,7 +1,7 @@
 # Insertion, state observations, a small ACT on CPU (2 cores): 4 rounds of HG-DAgger after 20 demos.
 # The transfer-cube preset's policy, with consistent grasp labels and 5 post-success steps (insertion's expert lets
-# go right after success), trained 10x longer: at 3000 steps BC on 50 demos is 0.5%, at 30000 19.5% (README,
-# Benchmarks, "Insertion: training length").
+# go right after success), trained 10x longer: the length at which BC learns insertion at all (README, Benchmarks,
+# "Insertion: training length").
 output_dir: outputs/insertion_cpu
 scene:
   task: insertion
@@ -24,8 +24,7 @@ policy:
   n_heads: 4
   n_encoder_layers: 2
   n_decoder_layers: 1
-  # No CVAE: on the scripted expert's unimodal demos its posterior collapses (README, Benchmarks); without it a
-  # training step takes half the time at the same success.
+  # No CVAE: its posterior collapses on the scripted expert's unimodal demos (README, "ACT without its CVAE").
   use_vae: false
   chunk_size: 20
   n_action_steps: 10
