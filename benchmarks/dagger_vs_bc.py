@@ -2,9 +2,10 @@
 
 Runs `lerobot-dagger run` once per strategy with the same preset, seeds, policy and training budget (a strategy
 other than the preset's own gets its config class's defaults, e.g. `dagger`: constant β = 0.5, or the options
-given as `name:field=value,field=value`, each run in `<out>/name-field=value-...`; round 0 is
-the same expert demonstrations for every strategy; `bc` then records more demonstrations per round, the others
-collect corrections), then prints per round: cumulative expert labels and held-out success with its Wilson 95%
+given as `name:field=value,field=value`, each run in `<out>/name-field=value-...`; round 0 does not depend on the
+strategy, so it runs once, in `<out>/round0`, and every strategy's run starts from a copy of it (`round0_from`;
+`--own_round0` runs it per strategy instead); `bc` then records more demonstrations per round, the others collect
+corrections), then prints per round: cumulative expert labels and held-out success with its Wilson 95%
 interval, and writes one comparison plot.
 
 With `--reeval N`, every round's checkpoint of every strategy is evaluated again on N held-out seeds
@@ -14,7 +15,7 @@ metrics rows with these successes) and plotted as `<out>/dagger_vs_bc_reeval_<N>
 about ±15 points, 200 about ±7. Finished runs are not repeated (they resume as complete), nor are re-evaluations
 already cached in a run's own `reeval_<N>.jsonl` (`lerobot_dagger.reevaluation`), so `--reeval` can follow a
 comparison already on disk, and strategies run as separate processes (`--strategies bc` etc., same `--out`)
-can be joined by one more call with all of them.
+can be joined by one more call with all of them; such processes wait for the one that makes the shared round 0.
 
 Usage:
     python benchmarks/dagger_vs_bc.py --config_path configs/transfer_cube_cpu.yaml \
@@ -30,7 +31,7 @@ import json
 from pathlib import Path
 
 from lerobot_dagger.loop import load_config, run
-from lerobot_dagger.strategies import strategy_from_spec
+from lerobot_dagger.strategies import BCConfig, strategy_from_spec
 
 
 def main() -> None:
@@ -60,6 +61,11 @@ def main() -> None:
         default=1,
         help="processes for the re-evaluation's episodes (results do not depend on it)",
     )
+    parser.add_argument(
+        "--own_round0",
+        action="store_true",
+        help="each strategy runs its own round 0 instead of starting from a copy of the shared <out>/round0",
+    )
     args = parser.parse_args()
 
     import torch
@@ -67,11 +73,16 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     metrics, configs = [], []
-    for spec in args.strategies:
-        out = args.out / spec.replace(":", "-").replace(",", "-")
+    outs = [args.out / spec.replace(":", "-").replace(",", "-") for spec in args.strategies]
+    round0 = None
+    if not args.own_round0 and not all((out / "progress.json").exists() for out in outs):
+        round0 = shared_round0(args.config_path, args.overrides, args.out / "round0")
+    for spec, out in zip(args.strategies, outs, strict=True):
         cfg = load_config(args.config_path, [f"--output_dir={out}", *args.overrides])
         cfg.strategy = strategy_from_spec(spec, cfg.strategy)
         cfg.resume = out.exists()
+        if round0 is not None and not cfg.resume:
+            cfg.round0_from = round0
         run(cfg)
         metrics.append(out / "metrics.jsonl")
         configs.append(cfg)
@@ -95,6 +106,21 @@ def main() -> None:
             num_envs=args.reeval_envs,
             title=f"{args.config_path.name}: success on {args.reeval} held-out seeds vs expert labels",
         )
+
+
+def shared_round0(config_path: Path, overrides: list[str], out: Path) -> Path:
+    """Run (or find) round 0 of the preset in `out` (`--rounds=0`, as `bc`: no strategy's gate is fit on it); a
+    second process waits here (a blocking `flock` beside `out`) until the first has made it, then finds it
+    complete."""
+    import fcntl
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.with_name(f".{out.name}.lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        cfg = load_config(config_path, [f"--output_dir={out}", *overrides])
+        cfg.rounds, cfg.resume, cfg.strategy = 0, out.exists(), BCConfig()
+        run(cfg)
+    return out
 
 
 HEADER = (f"{'strategy':<16}{'round':>6}{'labels':>10}{'cost':>10}{'switches':>10}{'gated':>8}{'success':>10}"

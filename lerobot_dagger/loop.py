@@ -1,11 +1,11 @@
 """The DAgger loop: rounds of collect → aggregate → retrain (LeRobot's trainer) → evaluate, with resume.
 
 Round 0 records `initial_demos` expert demonstrations (or takes the episodes of `initial_dataset`, any LeRobot
-dataset); rounds 1..K roll out the current policy under the strategy (`bc` records more demonstrations instead: the
-baseline at an equal label budget). All rounds go into
-one LeRobotDataset (`output_dir/dataset`, round index per episode); each round trains on rounds 0..r, fine-tuned
-from round r-1's checkpoint or from scratch, or trains a residual head on a frozen round-0 base
-(`--train.mode`, `round_training`), and is evaluated on held-out seeds (the same seeds every round).
+dataset, or is copied from another run's round 0 with `round0_from`: `fork_round0`); rounds 1..K roll out the
+current policy under the strategy (`bc` records more demonstrations instead: the baseline at an equal label
+budget). All rounds go into one LeRobotDataset (`output_dir/dataset`, round index per episode); each round trains
+on rounds 0..r, fine-tuned from round r-1's checkpoint or from scratch, or trains a residual head on a frozen
+round-0 base (`--train.mode`, `round_training`), and is evaluated on held-out seeds (the same seeds every round).
 
 The config composes the stage settings of `config`: `scene`, `collection`, `train`, `eval`.
 
@@ -56,7 +56,7 @@ from lerobot_dagger.evaluate import evaluate
 from lerobot_dagger.gate_training import fit_round_gate, gate_metrics
 from lerobot_dagger.gating.bundle import GateBundle
 from lerobot_dagger.plots import RUN_FIGURE, plot_runs
-from lerobot_dagger.provenance import INFO, atomic_write_bytes
+from lerobot_dagger.provenance import INFO, atomic_write_bytes, read_episode_table, write_info_backup
 from lerobot_dagger.recovery import recover
 from lerobot_dagger.rerun_logging import LiveView
 from lerobot_dagger.strategies import BCConfig, DAggerConfig, GatedConfig, StrategyConfig
@@ -84,6 +84,10 @@ class RunConfig:
     # How the round-0 demonstrations are executed (shared by every strategy), e.g.
     # `--demos.execution_noise_std=0.02` for DART disturbances with clean labels; plain demonstrations by default.
     demos: BCConfig = field(default_factory=BCConfig)
+    # Round 0 copied from the completed round 0 of the run in this folder (its demonstrations, round-0 policy,
+    # metrics row and cached re-evaluations) instead of repeating it; the two configs must agree on everything
+    # round 0 depends on (`ROUND0_MAY_DIFFER`), e.g. strategies compared from one round 0 (`fork_round0`).
+    round0_from: Path | None = None
     # Correction rounds after round 0 (0 = behaviour cloning on the demonstrations only).
     rounds: int = 2
     # Episodes collected in each round >= 1 (rollouts, or demonstrations for `bc`).
@@ -137,8 +141,15 @@ RESUME_MAY_CHANGE = ("resume", "resume_force", "rounds", "eval.episodes", "eval.
                      "collection.num_envs", "collection.viz", "train.num_workers", "policy.device")
 
 
-def config_changes(old: dict, new: dict) -> list[str]:
-    """"field: old → new" for each leaf of two encoded configs that differs, outside `RESUME_MAY_CHANGE`."""
+#: Fields round 0 does not read (its demonstrations are executed by `demos` whatever the strategy, its policy is
+#: trained for `train.steps` whatever the mode): runs that differ only in these share their round 0.
+ROUND0_MAY_DIFFER = (*RESUME_MAY_CHANGE, "output_dir", "round0_from", "strategy", "rounds", "episodes_per_round",
+                     "train.round_steps", "train.mode", "train.residual")
+
+
+def config_changes(old: dict, new: dict, may_change: tuple[str, ...] = RESUME_MAY_CHANGE) -> list[str]:
+    """"field: old → new" for each leaf of two encoded configs that differs, outside `may_change` (dotted field
+    names; a name covers its sub-fields)."""
     def flat(d, prefix=""):
         out = {}
         for k, v in d.items():
@@ -151,7 +162,7 @@ def config_changes(old: dict, new: dict) -> list[str]:
 
     a, b = flat(old), flat(new)
     return [f"{k}: {a.get(k, '<unset>')!r} → {b.get(k, '<unset>')!r}" for k in sorted(a.keys() | b.keys())
-            if a.get(k) != b.get(k) and not any(k == f or k.startswith(f + ".") for f in RESUME_MAY_CHANGE)]
+            if a.get(k) != b.get(k) and not any(k == f or k.startswith(f + ".") for f in may_change)]
 
 
 def encode_config(cfg: RunConfig) -> dict:
@@ -283,6 +294,8 @@ def run(cfg: RunConfig) -> Path:
     out = Path(cfg.output_dir)
     if out.exists() and any(out.iterdir()) and not cfg.resume:
         raise FileExistsError(f"{out} exists; pass --resume=true to continue it or choose another --output_dir")
+    if cfg.round0_from is not None and not (out / "progress.json").exists():
+        fork_round0(Path(cfg.round0_from), cfg)
     if cfg.resume and (out / "config.json").exists():
         changes = config_changes(saved_config(out / "config.json"), encode_config(cfg))
         if changes and not cfg.resume_force:
@@ -300,6 +313,62 @@ def run(cfg: RunConfig) -> Path:
             _import_initial_dataset(Path(cfg.initial_dataset), out / "dataset")
         save_config(cfg, out / "config.json")
         return _run_rounds(cfg, out)
+
+
+def fork_round0(src: Path, cfg: RunConfig) -> Path:
+    """Make `cfg.output_dir` a run whose round 0 is that of the run in `src`, copied: the dataset (round 0's
+    episodes only), `train/round_00` (its policy; not a gate, which a gated strategy fits on its first resume),
+    the round-0 metrics row (renamed to this run and strategy) and the cached re-evaluations of its checkpoint.
+    `run(cfg)` then continues from round 1 as from a resumed run, bit for bit as if it had run round 0 itself
+    (round 0 is a function of the config fields outside `ROUND0_MAY_DIFFER`).
+
+    The copy is staged beside the run folder and appears complete or not at all. Raises, before writing anything:
+    `FileExistsError` if `cfg.output_dir` holds files; `ConfigError` if `src` has not completed round 0, its
+    dataset holds episodes of later rounds (fork a run made with `rounds=0`), or its config differs from `cfg` in
+    a field round 0 depends on (each difference named).
+    """
+    src, out = Path(src), Path(cfg.output_dir)
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out} exists; round0_from={str(src)!r} starts a new run only")
+    progress = read_progress(src)
+    if 0 not in progress["completed_rounds"]:
+        why = "no progress.json there" if not (src / "progress.json").exists() else "its round 0 is not complete"
+        raise ConfigError(f"round0_from={str(src)!r} is invalid; expected a run folder with a completed round 0 "
+                          f"({why})")
+    later = sorted({int(r) for r in read_episode_table(src / "dataset")["dagger_round"]} - {0})
+    if later:
+        raise ConfigError(f"round0_from={str(src)!r} is invalid: its dataset holds episodes of rounds {later}; "
+                          "expected a run with round 0 only (make it with --rounds=0)")
+    changes = config_changes(saved_config(src / "config.json"), encode_config(cfg), may_change=ROUND0_MAY_DIFFER)
+    if changes:
+        raise ConfigError(f"round0_from={str(src)!r} is invalid: its round 0 was made with another config: "
+                          + "; ".join(changes))
+    old = progress["checkpoints"]["0"]
+    new = str(out / Path(old).resolve().relative_to(src.resolve()))
+    staging = out.with_name(f".{out.name}.fork")
+    if staging.exists():  # a kill during an earlier fork
+        shutil.rmtree(staging)
+    (staging / "train").mkdir(parents=True)
+    with DatasetLock(src / "dataset", command=f"fork_round0 {src} -> {out}"):
+        copy_dataset(src / "dataset", staging / "dataset")
+    write_info_backup(staging / "dataset", f"local/{out.name}")  # the repo id the run's own rounds use
+    shutil.copytree(src / "train" / "round_00", staging / "train" / "round_00",
+                    ignore=shutil.ignore_patterns("gate", "members"))
+    row = next(r for r in map(json.loads, (src / "metrics.jsonl").read_text().splitlines()) if r["round"] == 0)
+    row = {k: v for k, v in row.items() if not k.startswith("gate_")}
+    row |= {"run": out.name, "strategy": cfg.strategy.type, "checkpoint": new}
+    (staging / "metrics.jsonl").write_text(json.dumps(row) + "\n")
+    for cache in src.glob("reeval_*.jsonl"):
+        lines = [r | {"checkpoint": new} for r in map(json.loads, cache.read_text().splitlines())
+                 if r["checkpoint"] == old]
+        (staging / cache.name).write_text("".join(json.dumps(r) + "\n" for r in lines))
+    _write_progress(staging, {"completed_rounds": [0], "checkpoints": {"0": new}, "gates": {}})
+    save_config(cfg, staging / "config.json")
+    if out.exists():
+        out.rmdir()
+    staging.rename(out)
+    logger.info("round 0 of %s copied from %s", out, src)
+    return out
 
 
 def _import_initial_dataset(src: Path, dataset: Path) -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fixtures import TINY_ACT_ARGS, data_frames, read_entities, tiny_run_config
+from fixtures import TINY_ACT_ARGS, data_frames, read_entities, tiny_act, tiny_run_config
 
 from lerobot_dagger import schema
 from lerobot_dagger.collection import collect_round, collection_seed
@@ -357,3 +357,49 @@ def test_reevaluation_evaluates_each_round_once_and_resumes_from_its_cache(tiny_
     cache.write_text(lines[0] + "\n")
     assert reevaluate_run(tiny_run, cfg.scene, settings, seed=cfg.seed) == rows
     assert cache.read_text().splitlines() == lines
+
+
+def test_a_run_started_from_another_runs_round0_continues_as_if_it_had_run_it(tmp_path):
+    """`round0_from`: the copied round 0 (dataset, policy, metrics row, cached re-evaluation) is the source's, and
+    round 1 collected from it equals round 1 of the same run made from scratch, frame for frame."""
+    from lerobot_dagger.reevaluation import reevaluate_run
+
+    base = run(tiny_run_config(tmp_path / "round0", rounds=0, eval_episodes=1))
+    reevaluate_run(base, SceneSettings(episode_length=20), EvalSettings(episodes=1), seed=0)
+    forked = run(tiny_run_config(tmp_path / "hg", strategy=HGDAggerConfig(), eval_episodes=1, round0_from=base))
+    alone = run(tiny_run_config(tmp_path / "hg_alone", strategy=HGDAggerConfig(), eval_episodes=1))
+
+    progress = read_progress(forked)
+    assert progress["completed_rounds"] == [0, 1]
+    assert progress["checkpoints"]["0"].startswith(str(forked / "train" / "round_00"))
+    src_ckpt, ckpt = Path(read_progress(base)["checkpoints"]["0"]), Path(progress["checkpoints"]["0"])
+    assert (ckpt / "model.safetensors").read_bytes() == (src_ckpt / "model.safetensors").read_bytes()
+    rows = [json.loads(line) for line in (forked / "metrics.jsonl").read_text().splitlines()]
+    src_row = json.loads((base / "metrics.jsonl").read_text())
+    assert rows[0] == src_row | {"run": "hg", "strategy": "hg_dagger", "checkpoint": str(ckpt)}
+    cache = [json.loads(line) for line in (forked / "reeval_1.jsonl").read_text().splitlines()]
+    assert [c["checkpoint"] for c in cache] == [str(ckpt)]
+    table = read_episode_table(forked / "dataset")
+    assert table.loc[table.dagger_round == 1, "strategy"].unique().tolist() == ["hg_dagger"]
+
+    a, b = data_frames(forked / "dataset"), data_frames(alone / "dataset")
+    columns = ["episode_index", "frame_index", "dagger_round", "action", "observation.state",
+               schema.CONTROL_SOURCE, schema.EXPERT_LABELED]
+    assert len(a) == len(b) and (a.dagger_round == 1).any()
+    for c in columns:
+        assert np.array_equal(np.stack(a[c].to_numpy()), np.stack(b[c].to_numpy())), c
+    assert [r["cumulative_expert_labels"] for r in rows] == [
+        json.loads(line)["cumulative_expert_labels"] for line in (alone / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_round0_from_refuses_a_source_it_cannot_stand_for_before_writing(tiny_run, tmp_path):
+    """A source with later rounds, one without round 0, or one made with a config round 0 depends on: refused,
+    naming the field, and nothing is written."""
+    with pytest.raises(ConfigError, match=r"rounds \[1\].*--rounds=0"):
+        run(tiny_run_config(tmp_path / "a", round0_from=tiny_run))
+    base = run(tiny_run_config(tmp_path / "round0", rounds=0, eval_episodes=1))
+    with pytest.raises(ConfigError, match=r"policy\.dim_model: 32 → 16"):
+        run(tiny_run_config(tmp_path / "b", policy=tiny_act(dim_model=16), round0_from=base))
+    with pytest.raises(ConfigError, match="expected a run folder with a completed round 0 .no progress.json"):
+        run(tiny_run_config(tmp_path / "c", round0_from=tmp_path / "nothing"))
+    assert not any(p.name in {"a", "b", "c"} or p.name.endswith(".fork") for p in tmp_path.iterdir())
