@@ -167,3 +167,28 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
     assert table == study.study_table(rows) and table in readme.read_text() and "old" not in readme.read_text()
     assert readme.read_text().startswith("intro\n") and readme.read_text().endswith("rest\n")
     assert (tmp_path / "study/study_transfer_cube.png").stat().st_size > 0
+
+
+def test_execution_horizon_evaluates_one_checkpoint_under_each_horizon(tmp_path):
+    """Each setting is the same weights with only `n_action_steps` / `temporal_ensemble_coeff` changed; a horizon
+    longer than the chunk is refused naming it."""
+    import pytest
+
+    from lerobot_dagger.loop import read_progress, run
+
+    horizon = _script("execution_horizon")
+    base = run(tiny_run_config(tmp_path / "run", rounds=0, eval_episodes=1))
+    ckpt = Path(read_progress(base)["checkpoints"]["0"])
+    out = tmp_path / "horizon.jsonl"
+    args = ["--checkpoint", str(ckpt), "--n_action_steps", "1", "5", "--temporal_ensemble", "0.01",
+            "--episodes", "2", "--episode_length", "20", "--out", str(out)]
+    assert horizon.main(args) == 0
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [(r["n_action_steps"], r["temporal_ensemble_coeff"]) for r in rows] == [(1, None), (5, None), (1, 0.01)]
+    assert all(r["n_eval_episodes"] == 2 for r in rows)
+    copy = horizon.with_horizon(ckpt, tmp_path / "copy", 1, 0.01)
+    a, b = json.loads((ckpt / "config.json").read_text()), json.loads((copy / "config.json").read_text())
+    assert {k for k in a if a[k] != b[k]} == {"n_action_steps", "temporal_ensemble_coeff"}
+    assert (copy / "model.safetensors").read_bytes() == (ckpt / "model.safetensors").read_bytes()
+    with pytest.raises(ValueError, match="n_action_steps=6 is invalid; expected 1..chunk_size=5"):
+        horizon.with_horizon(ckpt, tmp_path / "bad", 6, None)
