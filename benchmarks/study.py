@@ -7,7 +7,10 @@ What it does (nothing else):
   2. runs every (task, arm, seed) as an independent job through submitit (`executor`: `local` processes, `slurm`
      for a cluster, `debug` in this process): the loop `lerobot-dagger run` in `<out>/runs/<task>/<arm>/seed<S>`,
      then every round's checkpoint evaluated on `reeval_episodes` held-out seeds (`eval_seeds(seed, N)`, the same
-     scenes for every arm of a seed), cached in the run's `reeval_<N>.jsonl`;
+     scenes for every arm of a seed), cached in the run's `reeval_<N>.jsonl`. Round 0 does not depend on the
+     strategy, so a first wave of jobs makes it once per (task, seed) in `<out>/runs/<task>/round0/seed<S>`
+     (re-evaluated there too) and every arm whose overrides leave round 0 alone (`loop.ROUND0_MAY_DIFFER`) starts
+     from a copy of it (`round0_from`); an arm whose overrides change it runs its own;
   3. resumes: a job whose `job.json` is on disk is not run again (its rows are read back), an unfinished one
      continues its run (`--resume=true`) and re-uses the evaluations already cached;
   4. writes `<out>/study.csv` (a row per checkpoint), `<out>/study_<task>.png` (success against cumulative expert
@@ -40,6 +43,8 @@ os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 
 EXECUTORS = ("local", "slurm", "debug")
 TABLE_START, TABLE_END = "<!-- study-table:start -->", "<!-- study-table:end -->"
+#: The name of the shared round-0 runs (not an arm: their rows are not the study's).
+ROUND0 = "round0"
 #: CSV columns: one row per checkpoint (counts are cumulative over the run's rounds).
 COLUMNS = ("task", "arm", "strategy", "seed", "round", "expert_labels", "expert_cost", "expert_steps",
            "context_switches", "interventions", "success_rate", "success_ci_low", "success_ci_high",
@@ -123,8 +128,9 @@ class StudyConfig:
         if not self.arms:
             raise ConfigError("study.arms is empty; expected at least one {name, strategy} entry")
         names = [arm.name for arm in self.arms]
-        if len(set(names)) != len(names) or not all(names):
-            raise ConfigError(f"study.arms names {names} are invalid; expected unique, non-empty names")
+        if len(set(names)) != len(names) or not all(names) or ROUND0 in names:
+            raise ConfigError(f"study.arms names {names} are invalid; expected unique, non-empty names other than "
+                              f"{ROUND0!r} (the shared round 0's)")
         for arm in self.arms:
             strategy_from_spec(arm.strategy)  # an unknown strategy or field is refused here
         if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(
@@ -152,6 +158,8 @@ class Job:
     reeval_episodes: int
     reeval_envs: int
     threads: int
+    # The shared round-0 run this job's run starts from (None: it runs its own round 0).
+    round0_from: str | None = None
 
     @property
     def done_file(self) -> Path:
@@ -165,13 +173,27 @@ def load_study(path: Path) -> StudyConfig:
         return draccus.parse(StudyConfig, config_path=path, args=[])
 
 
-def study_jobs(study: StudyConfig) -> list[Job]:
-    """Every (task, arm, seed) of the study, in that order."""
+def study_jobs(study: StudyConfig) -> tuple[list[Job], list[Job]]:
+    """The shared round-0 jobs (one per task and seed, where an arm uses it) and every (task, arm, seed) job, in
+    that order; an arm's job starts from its task and seed's round 0 when its overrides leave round 0 alone."""
+    from lerobot_dagger.loop import ROUND0_MAY_DIFFER, config_changes, encode_config, load_config
+
     out = Path(study.output_dir)
-    return [Job(task, preset, arm.name, arm.strategy, (*study.overrides, *arm.overrides), seed,
-                str(out / "runs" / task / arm.name / f"seed{seed}"), study.reeval_episodes, study.reeval_envs,
-                study.threads)
-            for task, preset in study.tasks.items() for arm in study.arms for seed in study.seeds]
+    round0_jobs, jobs = [], []
+    for task, preset in study.tasks.items():
+        shared = (*study.overrides, "--rounds=0")
+        base = encode_config(load_config(Path(preset), list(shared)))
+        sharing = {arm.name for arm in study.arms if not config_changes(
+            base, encode_config(load_config(Path(preset), [*study.overrides, *arm.overrides])), ROUND0_MAY_DIFFER)}
+        round0 = {seed: str(out / "runs" / task / ROUND0 / f"seed{seed}") for seed in study.seeds}
+        if sharing:
+            round0_jobs += [Job(task, preset, ROUND0, "bc", shared, seed, round0[seed], study.reeval_episodes,
+                                study.reeval_envs, study.threads) for seed in study.seeds]
+        jobs += [Job(task, preset, arm.name, arm.strategy, (*study.overrides, *arm.overrides), seed,
+                     str(out / "runs" / task / arm.name / f"seed{seed}"), study.reeval_episodes, study.reeval_envs,
+                     study.threads, round0[seed] if arm.name in sharing else None)
+                 for arm in study.arms for seed in study.seeds]
+    return round0_jobs, jobs
 
 
 def run_job(job: Job) -> list[dict]:
@@ -189,6 +211,8 @@ def run_job(job: Job) -> list[dict]:
     cfg = load_config(Path(job.preset), [f"--output_dir={out}", f"--seed={job.seed}", *job.overrides])
     cfg.strategy = strategy_from_spec(job.strategy, cfg.strategy)
     cfg.resume = out.exists()
+    if job.round0_from is not None and not cfg.resume:
+        cfg.round0_from = Path(job.round0_from)
     run(cfg)
     rows, totals = [], dict.fromkeys(("expert_steps", "context_switches", "interventions"), 0)
     settings = EvalSettings(episodes=job.reeval_episodes, num_envs=job.reeval_envs)
@@ -232,15 +256,17 @@ def run_study(study: StudyConfig) -> list[dict]:
 
     # The job function travels by value: this script is not an importable module where the job runs.
     cloudpickle.register_pickle_by_value(sys.modules[run_job.__module__])
-    jobs = study_jobs(study)
-    todo = [job for job in jobs if not job.done_file.exists()]
-    print(f"study: {len(jobs)} jobs, {len(jobs) - len(todo)} finished on disk, {len(todo)} to run "
-          f"({study.executor} executor, {study.parallel} at once)", flush=True)
+    round0_jobs, jobs = study_jobs(study)
     executor = make_executor(study)
-    if isinstance(executor, submitit.AutoExecutor):
-        for future in executor.map_array(run_job, todo) if todo else []:
-            future.result()
-    else:
+    # Two phases: every arm job that starts from a shared round 0 needs it finished.
+    for phase, phase_jobs in (("shared round 0", round0_jobs), ("arm", jobs)):
+        todo = [job for job in phase_jobs if not job.done_file.exists()]
+        print(f"study: {len(phase_jobs)} {phase} jobs, {len(phase_jobs) - len(todo)} finished on disk, {len(todo)} "
+              f"to run ({study.executor} executor, {study.parallel} at once)", flush=True)
+        if isinstance(executor, submitit.AutoExecutor):
+            for future in executor.map_array(run_job, todo) if todo else []:
+                future.result()
+            continue
         for start in range(0, len(todo), study.parallel):
             wave = [executor.submit(run_job, job) for job in todo[start:start + study.parallel]]
             for job, future in zip(todo[start:start + study.parallel], wave):

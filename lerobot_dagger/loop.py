@@ -87,6 +87,7 @@ class RunConfig:
     # Round 0 copied from the completed round 0 of the run in this folder (its demonstrations, round-0 policy,
     # metrics row and cached re-evaluations) instead of repeating it; the two configs must agree on everything
     # round 0 depends on (`ROUND0_MAY_DIFFER`), e.g. strategies compared from one round 0 (`fork_round0`).
+    # Read for a new run only; a resumed run keeps the value it was made with.
     round0_from: Path | None = None
     # Correction rounds after round 0 (0 = behaviour cloning on the demonstrations only).
     rounds: int = 2
@@ -294,10 +295,12 @@ def run(cfg: RunConfig) -> Path:
     out = Path(cfg.output_dir)
     if out.exists() and any(out.iterdir()) and not cfg.resume:
         raise FileExistsError(f"{out} exists; pass --resume=true to continue it or choose another --output_dir")
-    if cfg.round0_from is not None and not (out / "progress.json").exists():
-        fork_round0(Path(cfg.round0_from), cfg)
     if cfg.resume and (out / "config.json").exists():
-        changes = config_changes(saved_config(out / "config.json"), encode_config(cfg))
+        saved = saved_config(out / "config.json")
+        if 0 in read_progress(out)["completed_rounds"]:
+            # Once a run has its round 0, where that came from is the run's own: a resume need not repeat it.
+            cfg.round0_from = Path(saved["round0_from"]) if saved.get("round0_from") else None
+        changes = config_changes(saved, encode_config(cfg))
         if changes and not cfg.resume_force:
             raise ConfigError(f"--resume=true with a config that differs from {out / 'config.json'}: "
                               + "; ".join(changes) + ". Resume with the run's own config (`--config_path="
@@ -305,6 +308,8 @@ def run(cfg: RunConfig) -> Path:
                               "with these changes")
         if changes:
             logger.warning("resuming %s with a changed config (--resume_force): %s", out, "; ".join(changes))
+    if cfg.round0_from is not None and not (out / "progress.json").exists():
+        fork_round0(Path(cfg.round0_from), cfg)
     out.mkdir(parents=True, exist_ok=True)
     with DatasetLock(out / "dataset", command=f"lerobot-dagger run --output_dir={out}"):
         if (out / "dataset").exists():

@@ -113,13 +113,21 @@ def test_study_config_refuses_unknown_tasks_strategies_and_mismatched_presets(tm
     monkeypatch.chdir(BENCHMARKS.parent)  # the shipped study names its presets from the repository's root
     shipped = study.load_study(Path("configs/study.yaml"))
     shipped.validate()
-    assert len(study.study_jobs(shipped)) == 2 * 11 * 3
+    round0, jobs = study.study_jobs(shipped)
+    assert len(jobs) == 2 * 11 * 3 and len(round0) == 2 * 3  # every shipped arm (the residual's too) shares round 0
+    assert {j.round0_from for j in jobs} == {j.run_dir for j in round0}
     good = json.loads(_tiny_study(tmp_path).read_text())
+    own = dict(good, arms=[*good["arms"], {"name": "wide", "strategy": "bc", "overrides": ["--policy.dim_model=48"]}])
+    path = tmp_path / "own.json"
+    path.write_text(json.dumps(own))
+    round0, jobs = study.study_jobs(study.load_study(path))
+    assert [j.round0_from is None for j in jobs] == [False, False, True]  # a wider policy makes its own round 0
     cases = [({"tasks": {"stacking": good["tasks"]["transfer_cube"]}}, "Unknown task 'stacking' in study.tasks"),
              ({"tasks": {"insertion": good["tasks"]["transfer_cube"]}},
               "is a 'transfer_cube' preset; expected 'insertion'"),
              ({"arms": [{"name": "x", "strategy": "dagger2"}]}, "Unknown strategy 'dagger2'"),
              ({"arms": [{"name": "x", "strategy": "bc"}, {"name": "x", "strategy": "hg_dagger"}]}, "expected unique"),
+             ({"arms": [{"name": "round0", "strategy": "bc"}]}, "other than 'round0'"),
              ({"seeds": [1, 1]}, r"study.seeds=\[1, 1\] is invalid"),
              ({"executor": "ray"}, "study.executor='ray' is invalid")]
     for i, (bad, message) in enumerate(cases):
@@ -163,6 +171,11 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
     assert [(r["arm"], r["round"]) for r in rows] == [("bc", 0), ("bc", 1), ("hg", 0), ("hg", 1)]
     assert all(r["seed"] == 4 and r["n_eval_episodes"] == 2 for r in rows)
     assert rows[1]["expert_labels"] > rows[0]["expert_labels"] == rows[2]["expert_labels"]  # round 0: the same demos
+    shared = tmp_path / "study/runs/transfer_cube/round0/seed4"
+    assert rows[0]["success_rate"] == rows[2]["success_rate"] == json.loads(
+        (shared / "job.json").read_text())["rows"][0]["success_rate"]  # one round 0, re-evaluated once, copied
+    assert json.loads((tmp_path / "study/runs/transfer_cube/hg/seed4/config.json").read_text())["round0_from"] == str(
+        shared)
     table = (tmp_path / "study/study.md").read_text()
     assert table == study.study_table(rows) and table in readme.read_text() and "old" not in readme.read_text()
     assert readme.read_text().startswith("intro\n") and readme.read_text().endswith("rest\n")

@@ -390,6 +390,10 @@ def test_a_run_started_from_another_runs_round0_continues_as_if_it_had_run_it(tm
         assert np.array_equal(np.stack(a[c].to_numpy()), np.stack(b[c].to_numpy())), c
     assert [r["cumulative_expert_labels"] for r in rows] == [
         json.loads(line)["cumulative_expert_labels"] for line in (alone / "metrics.jsonl").read_text().splitlines()]
+    # resumed for one more round without naming its source again: the run keeps where its round 0 came from
+    run(tiny_run_config(forked, strategy=HGDAggerConfig(), eval_episodes=1, rounds=2, resume=True))
+    assert read_progress(forked)["completed_rounds"] == [0, 1, 2]
+    assert json.loads((forked / "config.json").read_text())["round0_from"] == str(base)
 
 
 def test_round0_from_refuses_a_source_it_cannot_stand_for_before_writing(tiny_run, tmp_path):
