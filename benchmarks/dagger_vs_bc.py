@@ -30,7 +30,7 @@ import argparse
 import json
 from pathlib import Path
 
-from lerobot_dagger.loop import load_config, run
+from lerobot_dagger.loop import load_config, read_progress, run
 from lerobot_dagger.strategies import BCConfig, strategy_from_spec
 
 
@@ -117,9 +117,10 @@ def shared_round0(config_path: Path, overrides: list[str], out: Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.with_name(f".{out.name}.lock"), "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        cfg = load_config(config_path, [f"--output_dir={out}", *overrides])
-        cfg.rounds, cfg.resume, cfg.strategy = 0, out.exists(), BCConfig()
-        run(cfg)
+        if 0 not in read_progress(out)["completed_rounds"]:  # found complete: read only (others may be copying it)
+            cfg = load_config(config_path, [f"--output_dir={out}", *overrides])
+            cfg.rounds, cfg.resume, cfg.strategy = 0, out.exists(), BCConfig()
+            run(cfg)
     return out
 
 

@@ -354,8 +354,8 @@ def fork_round0(src: Path, cfg: RunConfig) -> Path:
     if staging.exists():  # a kill during an earlier fork
         shutil.rmtree(staging)
     (staging / "train").mkdir(parents=True)
-    with DatasetLock(src / "dataset", command=f"fork_round0 {src} -> {out}"):
-        copy_dataset(src / "dataset", staging / "dataset")
+    # A reader takes no lock (several runs fork one round 0 at once); the run's `recover` drops anything uncommitted.
+    copy_dataset(src / "dataset", staging / "dataset")
     write_info_backup(staging / "dataset", f"local/{out.name}")  # the repo id the run's own rounds use
     shutil.copytree(src / "train" / "round_00", staging / "train" / "round_00",
                     ignore=shutil.ignore_patterns("gate", "members"))
