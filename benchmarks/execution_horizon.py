@@ -48,8 +48,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episode_length", type=int, default=400, help="control steps per episode (the runs' budget)")
     ap.add_argument("--seed", type=int, default=0, help="base of the held-out seeds")
     ap.add_argument("--num_envs", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1: fastest on a shared machine)")
     ap.add_argument("--out", type=Path, default=None, help="also write one JSON line per setting here")
     args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
     trained = json.loads((args.checkpoint / "config.json").read_text())
     settings = [(n, None) for n in args.n_action_steps] + [(1, c) for c in args.temporal_ensemble]
     scene = SceneSettings(task=args.task, episode_length=args.episode_length)
