@@ -183,8 +183,10 @@ def study_jobs(study: StudyConfig) -> tuple[list[Job], list[Job]]:
     for task, preset in study.tasks.items():
         shared = (*study.overrides, "--rounds=0")
         base = encode_config(load_config(Path(preset), list(shared)))
-        sharing = {arm.name for arm in study.arms if not config_changes(
-            base, encode_config(load_config(Path(preset), [*study.overrides, *arm.overrides])), ROUND0_MAY_DIFFER)}
+        same = {overrides: not config_changes(base, encode_config(load_config(
+            Path(preset), [*study.overrides, *overrides])), ROUND0_MAY_DIFFER)
+            for overrides in {tuple(arm.overrides) for arm in study.arms}}  # one parse per distinct override list
+        sharing = {arm.name for arm in study.arms if same[tuple(arm.overrides)]}
         round0 = {seed: str(out / "runs" / task / ROUND0 / f"seed{seed}") for seed in study.seeds}
         if sharing:
             round0_jobs += [Job(task, preset, ROUND0, "bc", shared, seed, round0[seed], study.reeval_episodes,
