@@ -76,7 +76,8 @@ def main() -> None:
     outs = [args.out / spec.replace(":", "-").replace(",", "-") for spec in args.strategies]
     round0 = None
     if not args.own_round0 and not all((out / "progress.json").exists() for out in outs):
-        round0 = shared_round0(args.config_path, args.overrides, args.out / "round0")
+        round0 = shared_round0(args.config_path, args.overrides, args.out / "round0", reeval=args.reeval,
+                               reeval_envs=args.reeval_envs)
     for spec, out in zip(args.strategies, outs, strict=True):
         cfg = load_config(args.config_path, [f"--output_dir={out}", *args.overrides])
         cfg.strategy = strategy_from_spec(spec, cfg.strategy)
@@ -108,11 +109,14 @@ def main() -> None:
         )
 
 
-def shared_round0(config_path: Path, overrides: list[str], out: Path) -> Path:
-    """Run (or find) round 0 of the preset in `out` (`--rounds=0`, as `bc`: no strategy's gate is fit on it); a
-    second process waits here (a blocking `flock` beside `out`) until the first has made it, then finds it
-    complete."""
+def shared_round0(config_path: Path, overrides: list[str], out: Path, *, reeval: int = 0, reeval_envs: int = 1) -> Path:
+    """Run (or find) round 0 of the preset in `out` (`--rounds=0`, as `bc`: no strategy's gate is fit on it), with
+    `reeval` > 0 also its re-evaluation, which every fork then copies instead of repeating; a second process waits
+    here (a blocking `flock` beside `out`) until the first has made it, then finds it complete."""
     import fcntl
+
+    from lerobot_dagger.config import EvalSettings
+    from lerobot_dagger.reevaluation import reevaluate_run
 
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.with_name(f".{out.name}.lock"), "a") as lock:
@@ -121,6 +125,8 @@ def shared_round0(config_path: Path, overrides: list[str], out: Path) -> Path:
             cfg = load_config(config_path, [f"--output_dir={out}", *overrides])
             cfg.rounds, cfg.resume, cfg.strategy = 0, out.exists(), BCConfig()
             run(cfg)
+            if reeval > 0:
+                reevaluate_run(out, cfg.scene, EvalSettings(episodes=reeval, num_envs=reeval_envs), seed=cfg.seed)
     return out
 
 
