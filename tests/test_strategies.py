@@ -135,12 +135,36 @@ def test_hg_dagger_gate_takes_over_and_hands_back():
     assert out[0].gate_score == pytest.approx(np.sqrt(14) * 0.5)
 
 
+def test_hg_dagger_stall_rule_takes_over_a_persistent_small_disagreement():
+    # A stalled learner: one expert step (L2 0.075) from the label, under threshold=0.3 on every step.
+    stall, agree = np.full(14, 0.02), np.zeros(14)
+    expert = np.zeros(14)
+    seq = [stall] * 4 + [agree] + [stall] * 6 + [agree] * 12
+    plain = make_strategy(HGDAggerConfig(threshold=0.3, window=3), 1)
+    plain.reset(np.random.default_rng(0))
+    assert not any(plain.decide(p, expert).expert_acts for p in seq)
+    assert plain.episode_stats() == {}
+    cfg = HGDAggerConfig(threshold=0.3, window=3, release_threshold=0.05, release_window=2, min_takeover_steps=3,
+                         stall_window=5, stall_threshold=0.05)
+    strategy = make_strategy(cfg, 1)
+    strategy.reset(np.random.default_rng(0))
+    control = [strategy.decide(p, expert).expert_acts for p in seq]
+    # 4 stalled steps then an agreeing one restart the count; 5 in a row (steps 5-9) → takeover at step 9; the
+    # expert keeps control for min_takeover_steps=3 steps (9-11) and hands back at step 12, the second agreeing one.
+    assert [i for i, c in enumerate(control) if c] == [9, 10, 11]
+    assert strategy.episode_stats() == {"stall_takeovers": 1}
+    strategy.reset(np.random.default_rng(0))
+    assert strategy.episode_stats() == {"stall_takeovers": 0}
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [
         ({"threshold": 0.0}, "threshold must be > 0"),
         ({"threshold": 0.2, "release_threshold": 0.3}, "release_threshold must be in"),
         ({"window": 0}, "window must be >= 1"),
+        ({"stall_window": -1}, r"stall_window must be an integer >= 0 \(0: off\), got -1"),
+        ({"stall_window": 50, "stall_threshold": 0.3}, r"stall_threshold must be in \(0, threshold=0.3\), got 0.3"),
     ],
 )
 def test_hg_dagger_config_errors(kwargs, match):

@@ -85,4 +85,4 @@ class CRDAggerStrategy(HGDAggerStrategy):
 
     def episode_stats(self) -> dict:
         """`pushes`: steps with a correction; `clipped_pushes`: those where the bound cut the expert's delta."""
-        return {"pushes": self.pushes, "clipped_pushes": self.clipped}
+        return super().episode_stats() | {"pushes": self.pushes, "clipped_pushes": self.clipped}

@@ -5,6 +5,12 @@ gate signal is the L2 distance between the learner's and the expert's (14,) acti
 distance exceeded `threshold` for `window` consecutive steps, corrects for at least `min_takeover_steps`, and
 hands back once the distance stayed below `release_threshold` for `release_window` steps. Only frames under
 expert control are labels (`intervention=True`, `segment=RECOVERY`); the learner's frames keep its own actions.
+
+A stalled learner (one that holds its pose where the expert would go on) differs from the expert's label by one
+expert step only, far below `threshold`, so the operator above never takes over however long it waits; a person
+would. With `stall_window` > 0 it also takes over once the distance has stayed above `stall_threshold` for
+`stall_window` consecutive steps (a persistent disagreement, e.g. 0.05 for 1 s); `episode_stats` counts those
+takeovers apart (`stall_takeovers`).
 """
 
 from __future__ import annotations
@@ -36,6 +42,10 @@ class HGDAggerConfig(StrategyConfig):
     release_window: int = 5
     # The fewest steps of a takeover before it may hand back.
     min_takeover_steps: int = 10
+    # Also take over when the distance stayed above `stall_threshold` for this many consecutive steps (0: off).
+    stall_window: int = 0
+    # The persistent disagreement a stall is (rad / normalized gripper, < threshold); used when stall_window > 0.
+    stall_threshold: float = 0.05
 
     def validate(self) -> None:
         require(
@@ -51,6 +61,14 @@ class HGDAggerConfig(StrategyConfig):
         require(
             self.min_takeover_steps >= 0, f"strategy.min_takeover_steps must be >= 0, got {self.min_takeover_steps}"
         )
+        require(
+            isinstance(self.stall_window, int) and self.stall_window >= 0,
+            f"strategy.stall_window must be an integer >= 0 (0: off), got {self.stall_window}",
+        )
+        require(
+            self.stall_window == 0 or 0 < self.stall_threshold < self.threshold,
+            f"strategy.stall_threshold must be in (0, threshold={self.threshold}), got {self.stall_threshold}",
+        )
 
 
 @register_strategy(HGDAggerConfig)
@@ -60,23 +78,32 @@ class HGDAggerStrategy(Strategy):
     def reset(self, rng):
         self.expert_in_control = False
         self._above = 0
+        self._lingering = 0
         self._below = 0
         self._takeover_steps = 0
+        self._stall_takeovers = 0
 
     def decide(self, policy_action, expert_action, signals=None):
         cfg = self.config
         score = action_discrepancy(policy_action, expert_action)
         if not self.expert_in_control:
             self._above = self._above + 1 if score > cfg.threshold else 0
-            if self._above >= cfg.window:
+            self._lingering = self._lingering + 1 if score > cfg.stall_threshold else 0
+            stalled = 0 < cfg.stall_window <= self._lingering
+            if self._above >= cfg.window or stalled:
+                self._stall_takeovers += int(self._above < cfg.window)
                 self.expert_in_control, self._takeover_steps, self._below = True, 0, 0
         else:
             self._takeover_steps += 1
             self._below = self._below + 1 if score < cfg.release_threshold else 0
             if self._takeover_steps >= cfg.min_takeover_steps and self._below >= cfg.release_window:
-                self.expert_in_control, self._above = False, 0
+                self.expert_in_control, self._above, self._lingering = False, 0, 0
         if self.expert_in_control:
             return Decision(
                 ControlSource.EXPERT, labeled=True, intervention=True, gate_score=score, segment=Segment.RECOVERY
             )
         return Decision(ControlSource.POLICY, labeled=False, gate_score=score)
+
+    def episode_stats(self) -> dict:
+        """`stall_takeovers`: the episode's takeovers that the stall rule made (only with `stall_window` > 0)."""
+        return {"stall_takeovers": self._stall_takeovers} if self.config.stall_window else {}
