@@ -130,23 +130,25 @@ def shared_round0(config_path: Path, overrides: list[str], out: Path, *, reeval:
     return out
 
 
-HEADER = (f"{'strategy':<16}{'round':>6}{'labels':>10}{'cost':>10}{'switches':>10}{'gated':>8}{'success':>10}"
+HEADER = (f"{'run':<16}{'round':>6}{'labels':>10}{'cost':>10}{'switches':>10}{'gated':>8}{'success':>10}"
           f"{'95% CI':>16}{'wall s':>9}")
 
 
 def print_rows(rows: list[dict]) -> None:
-    """One line per round: cumulative expert labels, expert cost (`--cost.*`) and context switches (per strategy,
-    in row order), the fraction of steps a learned gate gave the expert, success and its interval, and the round's
-    wall seconds without its evaluation (collection + training + gate fit)."""
+    """One line per round, named by its run (two runs of one strategy, e.g. with other options, stay apart):
+    cumulative expert labels, expert cost (`--cost.*`) and context switches (per run, in row order), the fraction of
+    steps a learned gate gave the expert, success and its interval, and the round's wall seconds without its
+    evaluation (collection + training + gate fit)."""
     switches: dict[str, int] = {}
     for m in rows:
-        switches[m["strategy"]] = switches.get(m["strategy"], 0) + int(m.get("context_switches", 0))
+        run = m.get("run", m["strategy"])
+        switches[run] = switches.get(run, 0) + int(m.get("context_switches", 0))
         gated = f"{m['gate_fraction_gated']:.2f}" if "gate_fraction_gated" in m else "-"
         ci = f"[{m['success_ci_low']:.2f}, {m['success_ci_high']:.2f}]"
         cost = f"{m['cumulative_expert_cost']:.0f}" if "cumulative_expert_cost" in m else "-"
         wall = sum(m.get(k, 0) for k in ("collect_seconds", "train_seconds", "gate_fit_seconds"))
-        print(f"{m['strategy']:<16}{m['round']:>6}{m['cumulative_expert_labels']:>10}{cost:>10}"
-              f"{switches[m['strategy']]:>10}{gated:>8}{m['success_rate']:>10.2f}{ci:>16}{wall:>9.0f}")
+        print(f"{run:<16}{m['round']:>6}{m['cumulative_expert_labels']:>10}{cost:>10}"
+              f"{switches[run]:>10}{gated:>8}{m['success_rate']:>10.2f}{ci:>16}{wall:>9.0f}")
 
 
 def reevaluate(configs, n: int, path: Path, *, title: str, num_envs: int = 1) -> None:
