@@ -205,3 +205,18 @@ def test_execution_horizon_evaluates_one_checkpoint_under_each_horizon(tmp_path)
     assert (copy / "model.safetensors").read_bytes() == (ckpt / "model.safetensors").read_bytes()
     with pytest.raises(ValueError, match="n_action_steps=6 is invalid; expected 1..chunk_size=5"):
         horizon.with_horizon(ckpt, tmp_path / "bad", 6, None)
+
+
+def test_dagger_vs_bc_table_counts_context_switches_per_run(capsys):
+    # Two runs of one strategy (other options) side by side: each row's switches are its own run's cumulative count.
+    dagger_vs_bc = _script("dagger_vs_bc")
+    common = {"strategy": "hg_dagger", "cumulative_expert_labels": 100, "success_rate": 0.5, "success_ci_low": 0.4,
+              "success_ci_high": 0.6}
+    rows = [common | {"run": run, "round": r, "context_switches": n}
+            for run, counts in (("hg_dagger", [0, 3, 4]), ("hg_dagger-stall_window=50", [0, 5, 6])) for r, n in
+            enumerate(counts)]
+    dagger_vs_bc.print_rows(rows)
+    lines = capsys.readouterr().out.splitlines()
+    assert [(line.split()[0], int(line.split()[4])) for line in lines] == [
+        ("hg_dagger", 0), ("hg_dagger", 3), ("hg_dagger", 7),
+        ("hg_dagger-stall_window=50", 0), ("hg_dagger-stall_window=50", 5), ("hg_dagger-stall_window=50", 11)]
