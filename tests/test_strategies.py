@@ -144,6 +144,7 @@ def test_hg_dagger_stall_rule_takes_over_a_persistent_small_disagreement():
     plain.reset(np.random.default_rng(0))
     assert not any(plain.decide(p, expert).expert_acts for p in seq)
     assert plain.episode_stats() == {}
+    assert "stall_threshold" not in plain.episode_params() and "threshold" in plain.episode_params()
     cfg = HGDAggerConfig(threshold=0.3, window=3, release_threshold=0.05, release_window=2, min_takeover_steps=3,
                          stall_window=5, stall_threshold=0.05)
     strategy = make_strategy(cfg, 1)
@@ -153,6 +154,7 @@ def test_hg_dagger_stall_rule_takes_over_a_persistent_small_disagreement():
     # expert keeps control for min_takeover_steps=3 steps (9-11) and hands back at step 12, the second agreeing one.
     assert [i for i, c in enumerate(control) if c] == [9, 10, 11]
     assert strategy.episode_stats() == {"stall_takeovers": 1}
+    assert strategy.episode_params()["stall_threshold"] == 0.05
     strategy.reset(np.random.default_rng(0))
     assert strategy.episode_stats() == {"stall_takeovers": 0}
 

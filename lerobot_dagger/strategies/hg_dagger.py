@@ -104,6 +104,13 @@ class HGDAggerStrategy(Strategy):
             )
         return Decision(ControlSource.POLICY, labeled=False, gate_score=score)
 
+    def episode_params(self) -> dict:
+        """The config's params; without the stall rule's two while it is off (not a threshold in force)."""
+        params = self.config.params()
+        if not self.config.stall_window:
+            params = {k: v for k, v in params.items() if not k.startswith("stall_")}
+        return params
+
     def episode_stats(self) -> dict:
         """`stall_takeovers`: the episode's takeovers that the stall rule made (only with `stall_window` > 0)."""
         return {"stall_takeovers": self._stall_takeovers} if self.config.stall_window else {}
