@@ -141,7 +141,7 @@ def print_rows(rows: list[dict]) -> None:
     evaluation (collection + training + gate fit)."""
     switches: dict[str, int] = {}
     for m in rows:
-        run = m.get("run", m["strategy"])
+        run = m["run"]
         switches[run] = switches.get(run, 0) + int(m.get("context_switches", 0))
         gated = f"{m['gate_fraction_gated']:.2f}" if "gate_fraction_gated" in m else "-"
         ci = f"[{m['success_ci_low']:.2f}, {m['success_ci_high']:.2f}]"
