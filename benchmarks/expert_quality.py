@@ -15,6 +15,9 @@ What it measures, per task (real physics, no rendering, one process):
      approached along a smooth cosine ramp from the previous one; gripper waypoints uniform in [0, 1]);
    - "early_noise": k ~ U{50..100} (1-2 s) from the first step, white noise N(0, 0.1 rad) on the expert's own
      actions.
+   The perturbing policy's expert is the plain one (no options), whichever options the expert under test has, so
+   every expert variant recovers from the same handed-over states (an expert variant that also perturbed would
+   be measured on states of its own making).
    A handed-over state counts as unrecoverable, decided from that state alone, when an object is off the table or
    out of both arms' reach (centre outside x ∈ [-0.3, 0.3], y ∈ [0.25, 0.75], or below the table top), or still
    flying or falling there (faster than FLIGHT_SPEED) and comes to rest out of reach (physics run on from a copy of
@@ -127,8 +130,9 @@ def physically_impossible(model, data) -> bool:
     return False
 
 
-def perturb(env, expert, seed: int, family: str) -> tuple[str, int]:
-    """Run the perturbing policy of `family`; returns (outcome, steps), outcome in {'ok', 'solved', 'unstable',
+def perturb(env, perturber, seed: int, family: str) -> tuple[str, int]:
+    """Run the perturbing policy of `family` (`perturber`: the expert whose actions the noise families perturb);
+    returns (outcome, steps), outcome in {'ok', 'solved', 'unstable',
     'out_of_reach', 'thrown', 'impossible'} (the last four: unrecoverable)."""
     u = env.unwrapped
     rng = np.random.default_rng(seed)
@@ -141,7 +145,7 @@ def perturb(env, expert, seed: int, family: str) -> tuple[str, int]:
     try:
         for t in range(steps):
             if noise_std is not None:
-                action = expert.act(u.get_state()) + rng.normal(0.0, noise_std, size=14)
+                action = perturber.act(u.get_state()) + rng.normal(0.0, noise_std, size=14)
             else:
                 phase = t % RANDOM_TARGET_PERIOD
                 if phase == 0:
@@ -165,13 +169,13 @@ def perturb(env, expert, seed: int, family: str) -> tuple[str, int]:
     return "ok", steps
 
 
-def recovery(env, expert, seeds, family: str) -> dict:
-    """Perturb then hand over to the expert on every seed; counts of outcomes and recoveries."""
+def recovery(env, expert, perturber, seeds, family: str) -> dict:
+    """Perturb (with `perturber`) then hand over to `expert` on every seed; counts of outcomes and recoveries."""
     out = {"outcomes": dict.fromkeys(("ok", "solved", "unstable", "out_of_reach", "thrown", "impossible"), 0),
            "recovered": 0, "recovered_in_episode": 0, "impossible_recovered": 0, "failed": [], "outside": 0}
     for s in tqdm(seeds, desc=f"recovery ({family})", leave=False):
         env.reset(seed=s)
-        outcome, steps = perturb(env, expert, s, family)
+        outcome, steps = perturb(env, perturber, s, family)
         out["outcomes"][outcome] += 1
         if outcome not in ("ok", "impossible"):
             continue
@@ -217,6 +221,7 @@ def main() -> None:
     for task in args.tasks:
         env = make_env(task)
         expert = make_expert(task, grasp_hysteresis=args.grasp_hysteresis, break_friction=args.break_friction)
+        perturber = make_expert(task)
         times: list[float] = []
         outside = 0
         reset_ok = []
@@ -225,7 +230,7 @@ def main() -> None:
             ok, out, _ = run_expert(env, expert, EPISODE_LENGTH, times)
             reset_ok.append(ok)
             outside += out
-        results = {family: recovery(env, expert, seeds, family) for family in args.families}
+        results = {family: recovery(env, expert, perturber, seeds, family) for family in args.families}
         env.close()
 
         n = len(seeds)

@@ -75,19 +75,20 @@ def test_residual_benchmark_arms_share_the_data_rows_and_plot(tmp_path, capsys):
 def test_expert_quality_counts_an_object_thrown_out_of_reach_as_unrecoverable():
     """Early noise on insertion seed 17 flings the socket: at hand-over it is above the table and within reach,
     flying at ~0.9 m/s towards the far edge, where it lands off the table whatever the arms do. The benchmark
-    decides that from a copy of the physics and leaves the episode's own state untouched."""
+    decides that from a copy of the physics and leaves the episode's own state untouched. The perturbing
+    policy's expert is the plain one, whatever options the expert under test has."""
     quality = _script("expert_quality")
     env = make_env("insertion")
-    expert = make_expert("insertion", grasp_hysteresis=True)
+    perturber, expert = make_expert("insertion"), make_expert("insertion", grasp_hysteresis=True)
     env.reset(seed=17)
-    assert quality.perturb(env, expert, 17, "early_noise") == ("thrown", 87)
+    assert quality.perturb(env, perturber, 17, "early_noise") == ("thrown", 87)
     u = env.unwrapped
     assert quality.objects_reachable(u.data.qpos, 2) and u.get_state().step == 87  # in reach at hand-over
     for _ in range(quality.SETTLE_STEPS):  # with the expert acting, it is off the table a second later
         env.step(expert.act(u.get_state()))
     assert not quality.objects_reachable(u.data.qpos, 2)
     env.reset(seed=68)  # a socket knocked aside but at rest: recoverable
-    assert quality.perturb(env, expert, 68, "early_noise") == ("ok", 74)
+    assert quality.perturb(env, perturber, 68, "early_noise") == ("ok", 74)
     env.close()
 
 

@@ -311,6 +311,32 @@ def test_break_friction_pushes_resting_joints_a_dead_band():
     assert ok
 
 
+def test_insertion_waist_bound_reaches_a_socket_in_the_front_corner():
+    """A socket pushed into the left arm's front corner (x -0.24, y 0.32, turned 18°; where early noise left it on
+    seed 179) needs the waist past -0.9 rad to grasp it square: the insertion expert's waist bound (1.3) lets the
+    arm get there and lift it; the base bound (1.0) pins the IK at -0.9 and the arm hovers beside the socket."""
+
+    class BaseWaist(InsertionExpert):
+        HOME_WAIST = 1.0
+
+    env = make_env("insertion")
+    u = env.unwrapped
+    lifted = {}
+    for cls in (InsertionExpert, BaseWaist):
+        env.reset(seed=179)
+        u.data.qpos[23:30] = [-0.2407, 0.3229, 0.0228, 0.9878, 0.0217, 0.0037, 0.1543]  # socket free joint
+        mujoco.mj_forward(u.model, u.data)
+        expert = cls(TASKS["insertion"], grasp_hysteresis=True)
+        waist = []
+        for _ in range(350):
+            waist.append(float(u.data.qpos[0]))
+            env.step(expert.act(u.get_state()))
+        lifted[cls] = (float(u.data.qpos[25]), min(waist))
+    env.close()
+    assert lifted[InsertionExpert][0] > 0.1 and lifted[InsertionExpert][1] < -0.95
+    assert lifted[BaseWaist][0] < 0.03 and lifted[BaseWaist][1] > -0.91
+
+
 def _gripper_reversals(task: str, seed: int, **options) -> tuple[bool, int]:
     """(success, how often a gripper label flips from closed back to open and closed again) of one expert episode."""
     env, expert = make_env(task), make_expert(task, **options)

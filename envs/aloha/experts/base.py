@@ -37,8 +37,8 @@ MAX_STEP_POS = 0.015
 MAX_STEP_ROT = 0.04
 #: HOME bounds (rad) of each arm's 6 joints: an arm with a joint outside them (waist turned away, a wound-up
 #: roll, shoulder / elbow / wrist angle within 0.05 rad of its limit) goes HOME. The IK itself is bounded
-#: HOME_IK_MARGIN inside them, so the task phases never drive an arm into HOME (no HOME <-> IK chatter).
-HOME_WAIST = 1.0
+#: HOME_IK_MARGIN inside them, so the task phases never drive an arm into HOME (no HOME <-> IK chatter). The
+#: waist's bound is each expert's `HOME_WAIST`.
 HOME_FOREARM_ROLL = 1.6
 HOME_WRIST_ROTATE = 2.8
 HOME_LIMIT_MARGIN = 0.05
@@ -167,6 +167,9 @@ class Expert:
     """
 
     IK_SETTINGS = IKSettings()
+    #: HOME bound (rad) of the waist (see HOME_FOREARM_ROLL): an arm turned further away goes HOME, and the IK
+    #: turns it at most HOME_IK_MARGIN less.
+    HOME_WAIST = 1.0
 
     def __init__(
         self, task: TaskSpec, *, noise_std: float = 0.0, delay_steps: int = 0, skill: float = 1.0,
@@ -383,7 +386,7 @@ class Expert:
         """(6, 2) HOME bounds of an arm's joints (see HOME_WAIST etc.)."""
         rng = self.model.jnt_range[ARM_QPOS["left"]]
         bounds = rng + np.array([HOME_LIMIT_MARGIN, -HOME_LIMIT_MARGIN])
-        for j, lim in ((0, HOME_WAIST), (3, HOME_FOREARM_ROLL), (5, HOME_WRIST_ROTATE)):
+        for j, lim in ((0, self.HOME_WAIST), (3, HOME_FOREARM_ROLL), (5, HOME_WRIST_ROTATE)):
             bounds[j] = (-lim, lim)
         return bounds
 

@@ -20,6 +20,9 @@ class InsertionExpert(Expert):
     """
 
     IK_SETTINGS = IKSettings(wrist_rotate_posture_cost=3e-2)
+    #: A socket pushed to a back or front corner of the left arm's side needs the waist past 0.9 rad (the
+    #: IK's bound at the base's 1.0) to reach it with the gripper square to its axis.
+    HOME_WAIST = 1.3
     #: Socket centre held by the left arm (world, m).
     SOCKET_GOAL = np.array([-0.05, 0.5, 0.2])
     #: Peg centre while waiting for the socket (world, m).
