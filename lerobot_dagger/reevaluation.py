@@ -4,17 +4,20 @@ A run evaluates each round on its own `eval.episodes` (a few dozen on CPU); comp
 round's checkpoint on the same, larger set of held-out seeds (`evaluate.eval_seeds(seed, n)`: one set per seed,
 whatever the strategy). The evaluations are cached in the run's folder, one line per checkpoint appended as each
 finishes, so a killed benchmark keeps what it evaluated, a rerun evaluates only what is missing, and the cache goes
-with the run when the run is deleted.
+with the run when the run is deleted. A run whose round 0 was copied from another (`round0_from`) takes that round's
+evaluation from its source (evaluated and cached there once) while its checkpoint's weights are the source's bytes, so
+forks of one shared round 0 evaluate it once between them.
 """
 
 from __future__ import annotations
 
+import filecmp
 import json
 from pathlib import Path
 
 from lerobot_dagger.config import EvalSettings, SceneSettings
 from lerobot_dagger.evaluate import evaluate
-from lerobot_dagger.loop import read_progress
+from lerobot_dagger.loop import read_progress, saved_config
 
 
 def reevaluation_cache(run_dir: Path, episodes: int) -> Path:
@@ -37,9 +40,33 @@ def reevaluate_run(run_dir: Path, scene: SceneSettings, settings: EvalSettings, 
     for m in sorted(metrics, key=lambda m: m["round"]):
         checkpoint = checkpoints[str(m["round"])]
         if checkpoint not in done:
-            ev = evaluate(checkpoint, scene, settings, seed=seed, progress=False)
-            done[checkpoint] = {"checkpoint": checkpoint, **ev.as_dict()}
+            row = _forked_round0_row(Path(run_dir), checkpoint, scene, settings, seed) if m["round"] == 0 else None
+            if row is None:
+                row = evaluate(checkpoint, scene, settings, seed=seed, progress=False).as_dict()
+            done[checkpoint] = {"checkpoint": checkpoint, **row}
             with cache.open("a") as f:
                 f.write(json.dumps(done[checkpoint]) + "\n")
         rows.append(m | done[checkpoint])
     return rows
+
+
+def _forked_round0_row(run_dir: Path, checkpoint: str, scene: SceneSettings, settings: EvalSettings,
+                       seed: int) -> dict | None:
+    """The success fields of the source run's round 0 (re-evaluated and cached in the source if missing) for a run
+    forked from it (`round0_from` in its config.json), or None: no source, or `checkpoint`'s weights and
+    normalization stats (its `.safetensors` files) are not byte-identical to the source's."""
+    config = run_dir / "config.json"
+    source = saved_config(config).get("round0_from") if config.exists() else None
+    if not source or not (Path(source) / "progress.json").exists():
+        return None
+    source_key = read_progress(Path(source))["checkpoints"]["0"]
+    source_checkpoint = Path(source_key)
+    files = sorted(p.relative_to(checkpoint) for p in Path(checkpoint).rglob("*.safetensors"))
+    if not files or files != sorted(p.relative_to(source_checkpoint) for p in source_checkpoint.rglob("*.safetensors")):
+        return None
+    if not all(filecmp.cmp(Path(checkpoint) / f, source_checkpoint / f, shallow=False) for f in files):
+        return None
+    reevaluate_run(Path(source), scene, settings, seed=seed)  # evaluated and cached there if missing
+    cache = reevaluation_cache(Path(source), settings.episodes)
+    row = next(r for r in map(json.loads, cache.read_text().splitlines()) if r["checkpoint"] == source_key)
+    return {k: v for k, v in row.items() if k != "checkpoint"}

@@ -359,6 +359,42 @@ def test_reevaluation_evaluates_each_round_once_and_resumes_from_its_cache(tiny_
     assert cache.read_text().splitlines() == lines
 
 
+def test_forks_of_one_round0_reevaluate_it_once_in_their_source(tmp_path, monkeypatch):
+    """Runs forked from a shared round 0 that had no re-evaluation yet: the first fork's re-evaluation evaluates the
+    source's round 0 (cached in the source) and its own round 1, the second fork only its round 1, and both carry
+    the source's round-0 result; a fork whose round-0 weights no longer match its source's evaluates its own."""
+    import lerobot_dagger.reevaluation as reevaluation
+
+    evaluated = []
+
+    def counting(checkpoint, *args, **kwargs):
+        evaluated.append(checkpoint)
+        return evaluate(checkpoint, *args, **kwargs)
+
+    monkeypatch.setattr(reevaluation, "evaluate", counting)
+    base = run(tiny_run_config(tmp_path / "round0", rounds=0, eval_episodes=1))
+    forks = [run(tiny_run_config(tmp_path / name, strategy=HGDAggerConfig(), eval_episodes=1, round0_from=base))
+             for name in ("a", "b", "c")]
+    forks, third = forks[:2], forks[2]
+    scene, settings = SceneSettings(episode_length=20), EvalSettings(episodes=2)
+    source_ckpt = read_progress(base)["checkpoints"]["0"]
+    rows = [reevaluation.reevaluate_run(f, scene, settings, seed=0) for f in forks]
+    own = [read_progress(f)["checkpoints"] for f in forks]
+    assert evaluated == [source_ckpt, own[0]["1"], own[1]["1"]]
+    (source_row,) = reevaluation.reevaluate_run(base, scene, settings, seed=0)
+    assert len(evaluated) == 3  # cached in the source
+    fields = ("success_rate", "eval_successes", "n_eval_episodes", "mean_max_reward_stage")
+    for r, o in zip(rows, own, strict=True):
+        assert r[0]["checkpoint"] == o["0"] and all(r[0][k] == source_row[k] for k in fields)
+
+    # The source's weights replaced: the third fork's round 0 is no longer the source's bytes
+    weights = Path(source_ckpt) / "model.safetensors"
+    weights.write_bytes((Path(own[0]["1"]) / "model.safetensors").read_bytes())
+    evaluated.clear()
+    reevaluation.reevaluate_run(third, scene, settings, seed=0)
+    assert evaluated == [read_progress(third)["checkpoints"]["0"], read_progress(third)["checkpoints"]["1"]]
+
+
 def test_a_run_started_from_another_runs_round0_continues_as_if_it_had_run_it(tmp_path):
     """`round0_from`: the copied round 0 (dataset, policy, metrics row, cached re-evaluation) is the source's, and
     round 1 collected from it equals round 1 of the same run made from scratch, frame for frame."""
