@@ -132,8 +132,8 @@ def physically_impossible(model, data) -> bool:
 
 def perturb(env, perturber, seed: int, family: str) -> tuple[str, int]:
     """Run the perturbing policy of `family` (`perturber`: the expert whose actions the noise families perturb);
-    returns (outcome, steps), outcome in {'ok', 'solved', 'unstable',
-    'out_of_reach', 'thrown', 'impossible'} (the last four: unrecoverable)."""
+    returns (outcome, steps), outcome in {'ok', 'solved', 'unstable', 'out_of_reach', 'thrown', 'impossible'} (the
+    last four: unrecoverable)."""
     u = env.unwrapped
     rng = np.random.default_rng(seed)
     (lo_steps, hi_steps), noise_std = FAMILIES[family]
