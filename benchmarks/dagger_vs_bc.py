@@ -13,9 +13,10 @@ With `--reeval N`, every round's checkpoint of every strategy is evaluated again
 `eval_episodes` of them), printed with Wilson 95% intervals, written to `<out>/reeval_<N>.jsonl` (the runs'
 metrics rows with these successes) and plotted as `<out>/dagger_vs_bc_reeval_<N>.png`: 40 episodes give intervals of
 about ±15 points, 200 about ±7. Finished runs are not repeated (they resume as complete), nor are re-evaluations
-already cached in a run's own `reeval_<N>.jsonl` (`lerobot_dagger.reevaluation`), so `--reeval` can follow a
-comparison already on disk, and strategies run as separate processes (`--strategies bc` etc., same `--out`)
-can be joined by one more call with all of them; such processes wait for the one that makes the shared round 0.
+already cached in a run's own `reeval_<N>.jsonl` (`lerobot_dagger.reevaluation`; the shared round 0 is evaluated
+once, in `<out>/round0`, for all the runs forked from it), so `--reeval` can follow a comparison already on disk,
+and strategies run as separate processes (`--strategies bc` etc., same `--out`) can be joined by one more call with
+all of them; such processes wait for the one that makes the shared round 0.
 
 Usage:
     python benchmarks/dagger_vs_bc.py --config_path configs/transfer_cube_cpu.yaml \
