@@ -32,27 +32,34 @@ def reevaluate_run(run_dir: Path, scene: SceneSettings, settings: EvalSettings, 
 
     `scene` is the run's (the task and episode length the policy is judged on); `settings.num_envs` changes only
     the speed (episodes depend on their seed alone)."""
+    done = _evaluations(Path(run_dir), scene, settings, seed)
+    checkpoints = read_progress(Path(run_dir))["checkpoints"]
+    metrics = map(json.loads, (Path(run_dir) / "metrics.jsonl").read_text().splitlines())
+    return [m | done[checkpoints[str(m["round"])]] for m in sorted(metrics, key=lambda m: m["round"])]
+
+
+def _evaluations(run_dir: Path, scene: SceneSettings, settings: EvalSettings, seed: int) -> dict[str, dict]:
+    """`{checkpoint: {"checkpoint": ..., **EvalResult.as_dict()}}` for every completed round of the run, read from
+    its cache, the missing ones evaluated (a forked round 0 taken from its source, `_forked_round0_row`) and
+    appended to it in round order."""
     cache = reevaluation_cache(run_dir, settings.episodes)
     done = {r["checkpoint"]: r for r in map(json.loads, cache.read_text().splitlines())} if cache.exists() else {}
-    checkpoints = read_progress(Path(run_dir))["checkpoints"]
-    rows = []
-    metrics = map(json.loads, (Path(run_dir) / "metrics.jsonl").read_text().splitlines())
-    for m in sorted(metrics, key=lambda m: m["round"]):
-        checkpoint = checkpoints[str(m["round"])]
+    progress = read_progress(run_dir)
+    for r in sorted(progress["completed_rounds"]):
+        checkpoint = progress["checkpoints"][str(r)]
         if checkpoint not in done:
-            row = _forked_round0_row(Path(run_dir), checkpoint, scene, settings, seed) if m["round"] == 0 else None
+            row = _forked_round0_row(run_dir, checkpoint, scene, settings, seed) if r == 0 else None
             if row is None:
                 row = evaluate(checkpoint, scene, settings, seed=seed, progress=False).as_dict()
             done[checkpoint] = {"checkpoint": checkpoint, **row}
             with cache.open("a") as f:
                 f.write(json.dumps(done[checkpoint]) + "\n")
-        rows.append(m | done[checkpoint])
-    return rows
+    return done
 
 
 def _forked_round0_row(run_dir: Path, checkpoint: str, scene: SceneSettings, settings: EvalSettings,
                        seed: int) -> dict | None:
-    """The success fields of the source run's round 0 (re-evaluated and cached in the source if missing) for a run
+    """The success fields of the source run's round 0 (evaluated and cached in the source if missing) for a run
     forked from it (`round0_from` in its config.json), or None: no source, or `checkpoint`'s weights and
     normalization stats (its `.safetensors` files) are not byte-identical to the source's."""
     config = run_dir / "config.json"
@@ -66,7 +73,5 @@ def _forked_round0_row(run_dir: Path, checkpoint: str, scene: SceneSettings, set
         return None
     if not all(filecmp.cmp(Path(checkpoint) / f, source_checkpoint / f, shallow=False) for f in files):
         return None
-    reevaluate_run(Path(source), scene, settings, seed=seed)  # evaluated and cached there if missing
-    cache = reevaluation_cache(Path(source), settings.episodes)
-    row = next(r for r in map(json.loads, cache.read_text().splitlines()) if r["checkpoint"] == source_key)
+    row = _evaluations(Path(source), scene, settings, seed)[source_key]
     return {k: v for k, v in row.items() if k != "checkpoint"}
