@@ -91,10 +91,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--overrides", action="append", default=[],
                     help="one draccus override of every preset per use, e.g. --overrides=--train.steps=3000")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    ap.add_argument("--train", nargs="+", type=int, default=None,
+                    help="train only these N of --demos (default all), in this order: two processes with the same "
+                         "--demos and --out split the trainings over one nested demo set")
     args = ap.parse_args(argv)
     if min(args.demos) < 1 or min(args.seeds) < 0 or args.eval_episodes < 1:
         ap.error(f"--demos must be >= 1, --seeds >= 0, --eval-episodes >= 1; got {args.demos}, {args.seeds}, "
                  f"{args.eval_episodes}")
+    sizes = sorted(set(args.demos))
+    train = sizes if args.train is None else args.train
+    if not set(train) <= set(sizes):
+        ap.error(f"--train {args.train}: each N must be one of --demos {sizes}")
 
     import torch
 
@@ -114,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
                 collect_round(work / "demos", scene=cfg.scene, collection=cfg.collection, strategy=cfg.demos,
                               round_index=rnd, seeds=[collection_seed(seed, rnd, i) for i in range(n)],
                               checkpoint=None, repo_id=f"local/{work.name}")
-            for k, n_demos in enumerate(sorted(set(args.demos))):
+            for n_demos in train:
+                k = sizes.index(n_demos)
                 if (config_path.stem, seed, n_demos) in done:
                     continue
                 out = work / f"train_{n_demos:03d}"

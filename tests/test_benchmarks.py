@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
 from fixtures import tiny_run_config
 
 from lerobot_dagger.config import SceneSettings, TrainSettings
@@ -35,9 +36,14 @@ def test_bc_scaling_nested_demos_rows_and_plot(tmp_path, capsys):
                                 train=TrainSettings(steps=2, batch_size=4, log_freq=1)), preset)
     out = tmp_path / "out"
     args = ["--configs", str(preset), "--demos", "1", "2", "--seeds", "3", "--eval-episodes", "2", "--out", str(out)]
-    assert bc_scaling.main(args) == 0
+    with pytest.raises(SystemExit):  # --train names an N outside --demos: refused before anything is recorded
+        bc_scaling.main([*args, "--train", "3"])
+    assert not out.exists()
+    assert bc_scaling.main([*args, "--train", "2"]) == 0  # one process's share: the larger set only
+    assert bc_scaling.main(args) == 0  # the rest (the 2-demo row is reused)
     rows = [json.loads(line) for line in (out / "bc_scaling.jsonl").read_text().splitlines()]
-    assert [(r["seed"], r["demos"]) for r in rows] == [(3, 1), (3, 2)]
+    assert [(r["seed"], r["demos"]) for r in rows] == [(3, 2), (3, 1)]
+    rows.sort(key=lambda r: r["demos"])
     assert rows[0]["demo_frames"] < rows[1]["demo_frames"]  # trained on the nested 1- and 2-demo sets
     assert all(r["n_eval_episodes"] == 2 and r["train_steps"] == 2 for r in rows)
     table = read_episode_table(out / "tiny" / "seed3" / "demos")
