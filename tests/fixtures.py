@@ -176,6 +176,26 @@ def tiny_run_config(out: Path | None, *, scene=None, collection=None, train=None
     return RunConfig(**(base | overrides))
 
 
+def tiny_gated_strategy(name: str):
+    """A gated strategy's config with a tiny gate network (and doubt) for the tiny loop."""
+    from lerobot_dagger.gating.doubt import DoubtSettings
+    from lerobot_dagger.gating.networks import GateNetSettings
+    from lerobot_dagger.strategies import (
+        EnsembleDAggerConfig,
+        LazyDAggerConfig,
+        SafeDAggerConfig,
+        ThriftyDAggerConfig,
+    )
+
+    net = GateNetSettings(steps=20, hidden=[8])
+    return {
+        "ensemble_dagger": lambda: EnsembleDAggerConfig(gate_net=net, doubt=DoubtSettings("ensemble", members=2)),
+        "safe_dagger": lambda: SafeDAggerConfig(gate_net=net),
+        "lazy_dagger": lambda: LazyDAggerConfig(gate_net=net),
+        "thrifty_dagger": lambda: ThriftyDAggerConfig(gate_net=net, doubt=DoubtSettings(passes=3), alpha=0.2),
+    }[name]()
+
+
 # ------------------------------------------------------------------------------------ training view datasets
 SEGMENTS_REPO_ID = "local/dagger_test"
 CHUNK = 5

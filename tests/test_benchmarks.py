@@ -9,11 +9,11 @@ import sys
 from pathlib import Path
 
 import pytest
-from fixtures import tiny_run_config
+from fixtures import data_frames, tiny_gated_strategy, tiny_run_config
 
 from lerobot_dagger.config import SceneSettings, TrainSettings
 from lerobot_dagger.envs import make_env, make_expert
-from lerobot_dagger.loop import save_config
+from lerobot_dagger.loop import run, save_config
 from lerobot_dagger.policies.residual.base_checkpoint import file_hashes
 from lerobot_dagger.provenance import read_episode_table
 
@@ -194,7 +194,7 @@ def test_execution_horizon_evaluates_one_checkpoint_under_each_horizon(tmp_path)
     longer than the chunk is refused naming it."""
     import pytest
 
-    from lerobot_dagger.loop import read_progress, run
+    from lerobot_dagger.loop import read_progress
 
     horizon = _script("execution_horizon")
     base = run(tiny_run_config(tmp_path / "run", rounds=0, eval_episodes=1))
@@ -227,3 +227,59 @@ def test_dagger_vs_bc_table_counts_context_switches_per_run(capsys):
     assert [(line.split()[0], int(line.split()[4])) for line in lines] == [
         ("hg_dagger", 0), ("hg_dagger", 3), ("hg_dagger", 7),
         ("hg_dagger-stall_window=50", 0), ("hg_dagger-stall_window=50", 5), ("hg_dagger-stall_window=50", 11)]
+
+
+def test_generalization_gap_re_makes_the_training_demos_and_refuses_other_expert_settings(tmp_path, capsys):
+    """The training episodes are re-made from their seeds and checked against the dataset's actions; the summary's
+    parts are consistent (groups average to the whole, phase counts to the states); a preset whose expert differs
+    from the one that recorded the dataset is refused naming the episode."""
+    from lerobot_dagger.loop import read_progress
+
+    gap = _script("generalization_gap")
+    cfg = tiny_run_config(tmp_path / "run", rounds=0, eval_episodes=1)
+    preset = tmp_path / "tiny.json"
+    save_config(cfg, preset)
+    run(cfg)
+    ckpt = read_progress(tmp_path / "run")["checkpoints"]["0"]
+    out = tmp_path / "gap.json"
+    args = ["--config_path", str(preset), "--checkpoint", ckpt, "--dataset", str(tmp_path / "run" / "dataset"),
+            "--heldout", "2", "--out", str(out)]
+    assert gap.main(args) == 0
+    result = json.loads(out.read_text())
+    for name, episodes in (("train", cfg.initial_demos), ("heldout", 2)):
+        part = result[name]
+        assert part["episodes"] == episodes and part["states"] == episodes * cfg.scene.episode_length
+        widths = {"left joints": 6, "left gripper": 1, "right joints": 6, "right gripper": 1}
+        whole = sum(widths[g] * e for g, e in part["groups"].items()) / 14
+        assert abs(whole - part["error"]) < 1e-9 and part["error"] > 0
+        for arm in ("left", "right"):
+            assert sum(n for n, _ in part["phases"][arm].values()) == part["states"]
+    assert "heldout" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match=r"episode 0 \(seed 0\) re-made by the preset's expert differs"):
+        gap.main([*args, "--overrides=--collection.expert.skill=0.5"])
+
+
+def test_supervision_gap_reads_a_gated_round_against_its_thresholds(tmp_path, capsys):
+    """Every round-1 frame is counted once, under the expert or the learner; the thresholds printed are the ones
+    recorded with the round's episodes; the takeovers add up to the expert's frames; a round without a previous
+    checkpoint is refused naming it."""
+    from lerobot_dagger.schema import ControlSource
+
+    gap = _script("supervision_gap")
+    out = tmp_path / "run"
+    run(tiny_run_config(out, strategy=tiny_gated_strategy("lazy_dagger"), eval_episodes=1))
+    assert gap.main(["--run", str(out), "--out", str(tmp_path / "gap.json")]) == 0
+    result = json.loads((tmp_path / "gap.json").read_text())
+    table = read_episode_table(out / "dataset")
+    params = json.loads(table.loc[table.dagger_round == 1, "strategy_params"].iloc[0])
+    assert result["thresholds"] == params["thresholds"] and set(params["thresholds"]) >= {"tau_auto", "tau_sup"}
+    frames = data_frames(out / "dataset")
+    round1 = frames[frames.dagger_round == 1]
+    counted = sum(v["frames"] for k, v in result["sets"].items() if k.startswith("round R"))
+    assert counted == len(round1)
+    expert = int((round1.control_source.to_numpy().reshape(-1) == int(ControlSource.EXPERT)).sum())
+    assert sum(result["takeovers"]) == expert
+    assert result["sets"]["training frames (rounds < R, labelled)"]["frames"] == int((frames.dagger_round == 0).sum())
+    assert "thresholds in force" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        gap.main(["--run", str(out), "--round", "2"])

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fixtures import TINY_ACT_ARGS, data_frames, read_entities, tiny_act, tiny_run_config
+from fixtures import TINY_ACT_ARGS, data_frames, read_entities, tiny_act, tiny_gated_strategy, tiny_run_config
 
 from lerobot_dagger import schema
 from lerobot_dagger.collection import collect_round, collection_seed
@@ -262,25 +262,6 @@ def test_every_preset_runs_end_to_end_at_tiny_size(tmp_path, preset):
                        if cfg.scene.obs_type != "state" else [])
 
 
-def _gated(name: str):
-    from lerobot_dagger.gating.doubt import DoubtSettings
-    from lerobot_dagger.gating.networks import GateNetSettings
-    from lerobot_dagger.strategies import (
-        EnsembleDAggerConfig,
-        LazyDAggerConfig,
-        SafeDAggerConfig,
-        ThriftyDAggerConfig,
-    )
-
-    net = GateNetSettings(steps=20, hidden=[8])
-    return {
-        "ensemble_dagger": lambda: EnsembleDAggerConfig(gate_net=net, doubt=DoubtSettings("ensemble", members=2)),
-        "safe_dagger": lambda: SafeDAggerConfig(gate_net=net),
-        "lazy_dagger": lambda: LazyDAggerConfig(gate_net=net),
-        "thrifty_dagger": lambda: ThriftyDAggerConfig(gate_net=net, doubt=DoubtSettings(passes=3), alpha=0.2),
-    }[name]()
-
-
 @pytest.mark.parametrize(("name", "resumed"), [
     ("thrifty_dagger", True), ("ensemble_dagger", False), ("safe_dagger", False), ("lazy_dagger", False),
 ])
@@ -292,9 +273,9 @@ def test_gated_strategy_runs_end_to_end(tmp_path, name, resumed):
     from lerobot_dagger.gating.bundle import GateBundle, bundle_hash
 
     out = tmp_path / name
-    cfg = tiny_run_config(out, strategy=_gated(name), eval_episodes=1)
+    cfg = tiny_run_config(out, strategy=tiny_gated_strategy(name), eval_episodes=1)
     if resumed:
-        run(tiny_run_config(out, strategy=_gated(name), eval_episodes=1, rounds=0))
+        run(tiny_run_config(out, strategy=tiny_gated_strategy(name), eval_episodes=1, rounds=0))
         cfg.resume = True
     run(cfg)
     progress = read_progress(out)
@@ -323,7 +304,7 @@ def test_a_run_resumed_under_a_gated_strategy_fits_the_missing_gate(tiny_run, tm
 
     out = tmp_path / "continued"
     shutil.copytree(tiny_run, out)
-    run(tiny_run_config(out, strategy=_gated("safe_dagger"), rounds=2, eval_episodes=1, resume=True,
+    run(tiny_run_config(out, strategy=tiny_gated_strategy("safe_dagger"), rounds=2, eval_episodes=1, resume=True,
                         resume_force=True))  # another strategy: a deliberate change of the run's config
     progress = read_progress(out)
     assert progress["completed_rounds"] == [0, 1, 2] and set(progress["gates"]) == {"1", "2"}

@@ -1,0 +1,125 @@
+"""Where a gated run's expert held control: the learner's discrepancy there against the thresholds it was held to.
+
+A gated strategy hands control back when the learner's action at the state comes close enough to the expert's
+(`lazy_dagger`: ‖π(s) − a*‖ < τ_auto). Its thresholds are fit on the aggregate's labelled frames, which the
+policy was trained on; the states it meets under supervision are not. This reads one round of a run and prints
+both distributions side by side.
+
+What it does, for round R of `--run` (a `lerobot-dagger run` output folder):
+  1. loads the checkpoint that collected round R (round R − 1's) and the thresholds in force (the round's episode
+     table, `strategy_params.thresholds`);
+  2. at every frame of rounds < R with an expert label (the frames that checkpoint was trained on) and every frame
+     of round R, predicts the learner's fresh action (the first action of a chunk planned at the frame's
+     observation, what the gates compare) and takes its L2 distance to the expert's action (`expert_action`;
+     `action` on demonstration frames), as `strategies.base.action_discrepancy`;
+  3. prints the quantiles (10/50/90%) of that distance on the training frames, on round R's frames where the expert
+     was in control and where the learner was, the share of the training frames and of the learner's own frames
+     above each threshold, and the round's takeovers (count, median length).
+
+Usage:
+    MUJOCO_GL=egl python benchmarks/supervision_gap.py --run RUN [--round 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
+
+
+def run_lengths(flags: np.ndarray, episodes: np.ndarray) -> list[int]:
+    """Lengths of the runs of True in `flags` (frame order), never spanning two episodes."""
+    lengths, n = [], 0
+    for i, f in enumerate(flags):
+        if i and episodes[i] != episodes[i - 1] and n:
+            lengths.append(n)
+            n = 0
+        if f:
+            n += 1
+        elif n:
+            lengths.append(n)
+            n = 0
+    if n:
+        lengths.append(n)
+    return lengths
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", type=Path, required=True, help="a lerobot-dagger run folder")
+    ap.add_argument("--round", type=int, default=1, help="the round whose collection to read (>= 1)")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    ap.add_argument("--out", type=Path, default=None, help="write the numbers as JSON here")
+    args = ap.parse_args(argv)
+
+    import pandas as pd
+    import torch
+
+    from lerobot_dagger.loop import read_progress
+    from lerobot_dagger.policy_runner import PolicyRunner
+    from lerobot_dagger.provenance import read_episode_table
+    from lerobot_dagger.schema import ControlSource
+
+    torch.set_num_threads(args.threads)
+    checkpoints = read_progress(args.run)["checkpoints"]
+    table = read_episode_table(args.run / "dataset")
+    rounds = sorted(set(table["dagger_round"].tolist()))
+    if args.round < 1 or args.round not in rounds or str(args.round - 1) not in checkpoints:
+        ap.error(f"--round {args.round}: expected a collected round >= 1 of {args.run} whose previous round has a "
+                 f"checkpoint (rounds {rounds}, checkpoints {sorted(checkpoints)})")
+    params = json.loads(table.loc[table["dagger_round"] == args.round, "strategy_params"].iloc[0])
+    thresholds = params.get("thresholds", {})
+    runner = PolicyRunner(checkpoints[str(args.round - 1)])
+    frames = pd.concat(pd.read_parquet(p) for p in sorted((args.run / "dataset" / "data").rglob("*.parquet")))
+    frames = frames.sort_values("index")
+    frames = frames[frames["dagger_round"] <= args.round]
+
+    obs = {k: np.stack(frames[k].to_numpy()).astype(np.float32) for k in runner.input_keys}
+    fresh = np.concatenate([runner.first_actions({k: v[i : i + 2048] for k, v in obs.items()})
+                            for i in range(0, len(frames), 2048)])
+    expert = np.stack(frames["expert_action"].to_numpy()).astype(np.float64)
+    label = np.stack(frames["action"].to_numpy()).astype(np.float64)
+    expert = np.where(np.isnan(expert), label, expert)  # demonstrations: the label is the expert's action
+    gap = np.linalg.norm(fresh - expert, axis=1)
+    rnd = frames["dagger_round"].to_numpy().reshape(-1)
+    source = frames["control_source"].to_numpy().reshape(-1)
+    labeled = frames["expert_labeled"].to_numpy().reshape(-1).astype(bool)
+    sets = {"training frames (rounds < R, labelled)": (rnd < args.round) & labeled,
+            "round R, expert in control": (rnd == args.round) & (source == int(ControlSource.EXPERT)),
+            "round R, learner in control": (rnd == args.round) & (source == int(ControlSource.POLICY))}
+    print(f"learner {checkpoints[str(args.round - 1)]} on {args.run} round {args.round} "
+          f"({params.get('type')}); L2 of fresh action - expert action over the 14 action dims")
+    print(f"thresholds in force: {json.dumps({k: round(v, 4) for k, v in thresholds.items()})}")
+    result = {"run": str(args.run), "round": args.round, "thresholds": thresholds, "sets": {}}
+    print(f"{'frames':<42}{'n':>7}{'q10':>8}{'q50':>8}{'q90':>8}")
+    for name, mask in sets.items():
+        if mask.any():
+            q = np.quantile(gap[mask], [0.1, 0.5, 0.9])
+            result["sets"][name] = {"frames": int(mask.sum()), "quantiles": q.tolist()}
+            print(f"{name:<42}{int(mask.sum()):>7}{q[0]:>8.4f}{q[1]:>8.4f}{q[2]:>8.4f}")
+    train, learner = sets["training frames (rounds < R, labelled)"], sets["round R, learner in control"]
+    for name, value in thresholds.items():  # a supervised frame is >= the hand-back threshold by construction
+        line = f"{name} = {value:.4f}: above {np.mean(gap[train] > value):.1%} of the training frames"
+        if learner.any():
+            line += f", {np.mean(gap[learner] > value):.1%} of the learner's own frames"
+        print(line)
+    this = rnd == args.round
+    takeovers = run_lengths(source[this] == int(ControlSource.EXPERT), frames["episode_index"].to_numpy()[this])
+    if takeovers:
+        print(f"takeovers: {len(takeovers)} in {int((table['dagger_round'] == args.round).sum())} episodes, "
+              f"median {int(np.median(takeovers))} steps, longest {max(takeovers)}")
+    result["takeovers"] = takeovers
+    if args.out:
+        args.out.write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
