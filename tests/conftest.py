@@ -32,3 +32,17 @@ SLOW_FILES_FIRST = ("test_readme.py", "test_loop.py", "test_adoption.py", "test_
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the order within a file is kept
+
+
+@pytest.fixture(autouse=True)
+def _root_logging_restored():
+    """The root logger's handlers and level as they were before each test. LeRobot's trainer (`init_logging`)
+    replaces them with a handler on the `sys.stderr` of that moment, under `capsys` a buffer closed when the test
+    ends: a later test in the same worker would log into it and find "--- Logging error ---" in its own stderr."""
+    import logging
+
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    root.handlers[:] = handlers
+    root.setLevel(level)
