@@ -61,11 +61,7 @@ def expert_episode(env, expert, runner, seed: int, post_success_steps: int):
 
 def chunk_errors(runner, batch: dict, actions: np.ndarray, std: np.ndarray) -> np.ndarray:
     """(T, 14): per state, mean over the chunk of |predicted − executed| / std per action dimension."""
-    import torch
-
-    with torch.inference_mode():
-        chunk = runner.postprocessor(runner.policy.predict_action_chunk(runner.preprocessor(runner._tensors(batch))))
-    chunk = chunk.cpu().numpy().astype(np.float64)
+    chunk = runner.chunks(batch)
     n = len(actions)
     out = np.empty((n, actions.shape[1]))
     for t in range(n):
@@ -85,13 +81,11 @@ def summary(errors: list[np.ndarray], phases: list[tuple[str, str]]) -> dict:
     return out
 
 
-def dataset_actions(root: Path) -> dict[int, np.ndarray]:
+def dataset_actions(root: Path, episodes: list[int]) -> dict[int, np.ndarray]:
     """episode_index → (T, 14) recorded actions."""
-    import pandas as pd
+    from lerobot_dagger.gating.frames import read_frames
 
-    frame = pd.concat(pd.read_parquet(p, columns=["episode_index", "frame_index", "action"])
-                      for p in sorted((root / "data").rglob("*.parquet")))
-    frame = frame.sort_values(["episode_index", "frame_index"])
+    frame = read_frames(root, episodes, ["action"])
     return {int(k): np.stack(g["action"].to_numpy()) for k, g in frame.groupby("episode_index")}
 
 
@@ -125,12 +119,10 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"--rounds {unknown} not in {args.dataset} (its rounds: {sorted(set(table['dagger_round']))})")
         table = table[table["dagger_round"].isin(args.rounds)]
     runner = PolicyRunner(args.checkpoint)
-    # LeRobot's MEAN_STD normalization divides by std + 1e-8: the same units.
-    std = 1e-8 + next(np.asarray(s.stats["action"]["std"], dtype=np.float64).reshape(-1)
-                      for s in runner.postprocessor.steps if getattr(s, "stats", None) and "action" in s.stats)
+    std = runner.action_std
     env = cfg.scene.make_env()
     expert = cfg.collection.expert.make(cfg.scene.task)
-    recorded = dataset_actions(args.dataset)
+    recorded = dataset_actions(args.dataset, [int(e) for e in table["episode_index"]])
     sets = {"train": [(int(r.episode_index), int(r.seed)) for r in table.itertuples()],
             "heldout": [(None, s) for s in eval_seeds(cfg.seed, args.heldout)]}
     result = {}

@@ -59,9 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="write the numbers as JSON here")
     args = ap.parse_args(argv)
 
-    import pandas as pd
     import torch
 
+    from lerobot_dagger.gating.frames import read_frames
     from lerobot_dagger.loop import read_progress
     from lerobot_dagger.policy_runner import PolicyRunner
     from lerobot_dagger.provenance import read_episode_table
@@ -77,9 +77,9 @@ def main(argv: list[str] | None = None) -> int:
     params = json.loads(table.loc[table["dagger_round"] == args.round, "strategy_params"].iloc[0])
     thresholds = params.get("thresholds", {})
     runner = PolicyRunner(checkpoints[str(args.round - 1)])
-    frames = pd.concat(pd.read_parquet(p) for p in sorted((args.run / "dataset" / "data").rglob("*.parquet")))
-    frames = frames.sort_values("index")
-    frames = frames[frames["dagger_round"] <= args.round]
+    episodes = [int(e) for e in table.loc[table["dagger_round"] <= args.round, "episode_index"]]
+    frames = read_frames(args.run / "dataset", episodes, [*runner.input_keys, "expert_action", "action",
+                                                           "dagger_round", "control_source", "expert_labeled"])
 
     obs = {k: np.stack(frames[k].to_numpy()).astype(np.float32) for k in runner.input_keys}
     fresh = np.concatenate([runner.first_actions({k: v[i : i + 2048] for k, v in obs.items()})

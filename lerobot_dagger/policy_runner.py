@@ -83,8 +83,10 @@ class PolicyRunner:
                 self._queue.extend(self.postprocessor(chunk).squeeze(0).cpu().numpy().astype(np.float32))
             return self._queue.popleft()
 
-    def first_actions(self, frames: dict[str, np.ndarray], *, stochastic: bool = False) -> np.ndarray:
-        """(B, 14) float64: the first action of a fresh chunk at each of a batch of frames (the queue untouched).
+    def chunks(self, frames: dict[str, np.ndarray], *, stochastic: bool = False,
+               steps: int | None = None) -> np.ndarray:
+        """(B, S, 14) float64: the first S (`steps`, default the whole chunk) actions of a fresh chunk at each of a
+        batch of frames, in action units (the queue untouched).
 
         `stochastic`: one stochastic pass per row (`lerobot_compat.sampling.stochastic_chunk`: ACT's dropout
         active, diffusion's sampling) instead of the deterministic prediction.
@@ -95,5 +97,16 @@ class PolicyRunner:
         with torch.inference_mode():
             batch = self.preprocessor(self._tensors(frames))
             chunk = stochastic_chunk(self.policy, batch) if stochastic else self.policy.predict_action_chunk(batch)
-            first = self.postprocessor(chunk[:, :1])
-        return first[:, 0].cpu().numpy().astype(np.float64)
+            chunk = self.postprocessor(chunk[:, :steps])
+        return chunk.cpu().numpy().astype(np.float64)
+
+    def first_actions(self, frames: dict[str, np.ndarray], *, stochastic: bool = False) -> np.ndarray:
+        """(B, 14) float64: the first action of a fresh chunk at each of a batch of frames (`chunks`, one step)."""
+        return self.chunks(frames, stochastic=stochastic, steps=1)[:, 0]
+
+    @property
+    def action_std(self) -> np.ndarray:
+        """(14,) float64: the action std the policy was normalized with, plus LeRobot's 1e-8 (the units of its loss)."""
+        stats = next(s.stats["action"] for s in self.postprocessor.steps
+                     if getattr(s, "stats", None) and "action" in s.stats)
+        return 1e-8 + np.asarray(stats["std"], dtype=np.float64).reshape(-1)
