@@ -112,8 +112,6 @@ def _tiny_study(tmp_path: Path, **fields) -> Path:
 
 
 def test_study_config_refuses_unknown_tasks_strategies_and_mismatched_presets(tmp_path, monkeypatch):
-    import pytest
-
     from lerobot_dagger.errors import ConfigError
 
     study = _script("study")
@@ -192,8 +190,6 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
 def test_execution_horizon_evaluates_one_checkpoint_under_each_horizon(tmp_path):
     """Each setting is the same weights with only `n_action_steps` / `temporal_ensemble_coeff` changed; a horizon
     longer than the chunk is refused naming it."""
-    import pytest
-
     from lerobot_dagger.loop import read_progress
 
     horizon = _script("execution_horizon")
