@@ -112,13 +112,16 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     cfg = load_config(args.config_path, args.overrides)
-    table = read_episode_table(args.dataset)
+    try:  # a missing dataset or checkpoint: one line naming it, nothing run
+        table = read_episode_table(args.dataset)
+        runner = PolicyRunner(args.checkpoint)
+    except (FileNotFoundError, ValueError) as e:
+        ap.error(str(e))
     if args.rounds is not None:
         unknown = sorted(set(args.rounds) - set(table["dagger_round"].tolist()))
         if unknown:
             ap.error(f"--rounds {unknown} not in {args.dataset} (its rounds: {sorted(set(table['dagger_round']))})")
         table = table[table["dagger_round"].isin(args.rounds)]
-    runner = PolicyRunner(args.checkpoint)
     std = runner.action_std
     env = cfg.scene.make_env()
     expert = cfg.collection.expert.make(cfg.scene.task)

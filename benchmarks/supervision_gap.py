@@ -67,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot_dagger.provenance import read_episode_table
     from lerobot_dagger.schema import ControlSource
 
+    if not (args.run / "progress.json").is_file():
+        ap.error(f"--run {args.run}: not a lerobot-dagger run folder (no progress.json)")
     torch.set_num_threads(args.threads)
     checkpoints = read_progress(args.run)["checkpoints"]
     table = read_episode_table(args.run / "dataset")

@@ -253,6 +253,8 @@ def test_generalization_gap_re_makes_the_training_demos_and_refuses_other_expert
     assert "heldout" in capsys.readouterr().out
     with pytest.raises(SystemExit, match=r"episode 0 \(seed 0\) re-made by the preset's expert differs"):
         gap.main([*args, "--overrides=--collection.expert.skill=0.5"])
+    with pytest.raises(SystemExit):  # no checkpoint there: refused in one line before any episode runs
+        gap.main([*args[:2], "--checkpoint", str(tmp_path / "none"), *args[4:]])
 
 
 def test_supervision_gap_reads_a_gated_round_against_its_thresholds(tmp_path, capsys):
@@ -279,3 +281,5 @@ def test_supervision_gap_reads_a_gated_round_against_its_thresholds(tmp_path, ca
     assert "thresholds in force" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         gap.main(["--run", str(out), "--round", "2"])
+    with pytest.raises(SystemExit):  # not a run folder
+        gap.main(["--run", str(tmp_path)])
