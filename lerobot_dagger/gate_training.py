@@ -2,9 +2,11 @@
 
 `fit_round_gate` (called by the loop for gated strategies) trains the ensemble's extra members when the doubt
 estimator is an ensemble (LeRobot's trainer, bootstrap resamples of the episodes, one seed each; warm-started from
-the previous round's members like the policy), computes the new policy's proposals and doubts on every frame of
-rounds 0..r (`gating.frames`), lets the strategy fit its thresholds and networks (`GatedConfig.fit_gate`) and
-saves the bundle to `<round's train dir>/gate/`. `gate_metrics` reads a collected round's gate numbers off the
+the previous round's members like the policy) and, with cross-fitting, the fold policies (each on the episodes
+outside its fold, warm-started from the previous round's fold policy), computes the new policy's proposals and
+doubts (and the fold policies' held-out proposals) on every frame of rounds 0..r (`gating.frames`), lets the
+strategy fit its thresholds and networks (`GatedConfig.fit_gate`) and saves the bundle to
+`<round's train dir>/gate/`. `gate_metrics` reads a collected round's gate numbers off the
 dataset: steps gated, switches, and the gate score's accuracy / AUROC against the states the learner got wrong.
 """
 
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 import time
 from pathlib import Path
 
@@ -19,9 +22,10 @@ import numpy as np
 
 from lerobot_dagger import schema
 from lerobot_dagger.config import TrainSettings
+from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.gating.bundle import GateBundle
 from lerobot_dagger.gating.doubt import DoubtEstimator
-from lerobot_dagger.gating.frames import load_frame_set, read_frames
+from lerobot_dagger.gating.frames import fold_of, load_frame_set, read_frames
 from lerobot_dagger.gating.thresholds import accuracy, auroc
 from lerobot_dagger.policy_runner import PolicyRunner
 from lerobot_dagger.provenance import read_episode_table
@@ -40,20 +44,53 @@ def bootstrap_weights(episodes: list[int], seed: int) -> dict[int, float]:
     return {int(v): float(c) for v, c in zip(values, counts, strict=True)}
 
 
+def _previous(previous_gate: str | None, settings: TrainSettings, kind: str) -> list[str]:
+    """The previous round's extra policies of `kind` ("members" / "folds") to warm-start from ("finetune" only)."""
+    return getattr(GateBundle.load(previous_gate), kind) if previous_gate and settings.mode == "finetune" else []
+
+
+def _train_extra(out: Path, init_from: str | None, weights: dict[int, float], *, dataset_root: Path,
+                 settings: TrainSettings, seed: int, **training) -> str:
+    """One of a gate's extra policies, trained into `out` (a folder a kill left half-written is retrained)."""
+    if out.exists():
+        shutil.rmtree(out)
+    result = train_policy(dataset_root, output_dir=out, settings=settings, init_from=init_from, seed=seed,
+                          episode_weights=weights, **training)
+    return str(result.checkpoint_dir)
+
+
 def train_members(strategy: GatedConfig, *, dataset_root: Path, train_dir: Path, policy, settings: TrainSettings,
                   rounds: list[int], repo_id: str, seed: int, previous_gate: str | None) -> list[str]:
     """Checkpoints of the ensemble's members 1..K−1 of this round (member 0 is the round's policy)."""
     episodes = training_episodes(dataset_root, rounds)
-    previous = GateBundle.load(previous_gate).members if previous_gate and settings.mode == "finetune" else []
+    previous = _previous(previous_gate, settings, "members")
     members = []
     for k in range(1, strategy.doubt_settings.members):
         member_seed = seed * 1000 + k
-        out = train_dir / "members" / f"member_{k:02d}"
-        result = train_policy(dataset_root, policy=policy, output_dir=out, settings=settings, repo_id=repo_id,
-                              rounds=rounds, init_from=previous[k - 1] if len(previous) >= k else None,
-                              seed=member_seed, episode_weights=bootstrap_weights(episodes, member_seed))
-        members.append(str(result.checkpoint_dir))
+        members.append(_train_extra(
+            train_dir / "members" / f"member_{k:02d}", previous[k - 1] if len(previous) >= k else None,
+            bootstrap_weights(episodes, member_seed), dataset_root=dataset_root, settings=settings, seed=member_seed,
+            policy=policy, rounds=rounds, repo_id=repo_id))
     return members
+
+
+def train_folds(strategy: GatedConfig, *, dataset_root: Path, train_dir: Path, policy, settings: TrainSettings,
+                rounds: list[int], repo_id: str, seed: int, previous_gate: str | None) -> list[str]:
+    """Checkpoints of this round's K fold policies (`strategy.cross_fit.folds`): fold k's trained on the episodes of
+    rounds 0..r outside fold k (`gating.frames.fold_of`), with the round's settings and seed·1000 + 100 + k.
+
+    Raises `ConfigError` when a fold holds no episode (fewer episodes than folds)."""
+    folds = strategy.cross_fit.folds
+    episodes = np.asarray(training_episodes(dataset_root, rounds))
+    fold = fold_of(episodes, folds)
+    if len(np.unique(fold)) < folds:
+        raise ConfigError(f"strategy.cross_fit.folds={folds} is invalid for {len(episodes)} training episodes; "
+                          f"expected at most as many folds as episodes")
+    previous = _previous(previous_gate, settings, "folds")
+    return [_train_extra(train_dir / "folds" / f"fold_{k:02d}", previous[k] if len(previous) > k else None,
+                         {int(e): 1.0 for e in episodes[fold != k]}, dataset_root=dataset_root, settings=settings,
+                         seed=seed * 1000 + 100 + k, policy=policy, rounds=rounds, repo_id=repo_id)
+            for k in range(folds)]
 
 
 def fit_round_gate(strategy: GatedConfig, *, dataset_root: Path, checkpoint: str, train_dir: Path, policy,
@@ -62,23 +99,41 @@ def fit_round_gate(strategy: GatedConfig, *, dataset_root: Path, checkpoint: str
     """Fit and save the gate of the policy at `checkpoint` (trained on `rounds`); returns the gate folder."""
     t0 = time.perf_counter()
     doubt_settings = strategy.doubt_settings
+    extra = dict(dataset_root=dataset_root, train_dir=Path(train_dir), previous_gate=previous_gate, seed=seed,
+                 policy=policy, settings=settings, rounds=rounds, repo_id=repo_id)
     members = []
     if doubt_settings is not None and doubt_settings.estimator == "ensemble":
-        members = train_members(strategy, dataset_root=dataset_root, train_dir=train_dir, policy=policy,
-                                settings=settings, rounds=rounds, repo_id=repo_id, seed=seed,
-                                previous_gate=previous_gate)
+        members = train_members(strategy, **extra)
     t_members = time.perf_counter() - t0
+    folds = train_folds(strategy, **extra) if strategy.cross_fit.folds else []
+    t_folds = time.perf_counter() - t0 - t_members
     runner = PolicyRunner(checkpoint)
     doubt = None
     if doubt_settings is not None:
         doubt = DoubtEstimator(doubt_settings, runner, [PolicyRunner(m) for m in members])
-    frames = load_frame_set(dataset_root, training_episodes(dataset_root, rounds), runner, doubt)
+    frames = load_frame_set(dataset_root, training_episodes(dataset_root, rounds), runner, doubt,
+                            [PolicyRunner(f) for f in folds])
     bundle = strategy.fit_gate(frames, seed=seed)
-    bundle.members = members
-    bundle.metrics |= {"members_seconds": round(t_members, 2), "fit_seconds": round(time.perf_counter() - t0, 2)}
+    bundle.members, bundle.folds = members, folds
+    bundle.metrics |= {"members_seconds": round(t_members, 2), "folds_seconds": round(t_folds, 2),
+                       "fit_seconds": round(time.perf_counter() - t0, 2), **discrepancy_quantiles(frames)}
     folder = bundle.save(Path(train_dir) / GATE_DIR)
     logger.info("gate of %s: thresholds %s, fit %s", strategy.type, bundle.thresholds, bundle.metrics)
     return folder
+
+
+def discrepancy_quantiles(frames) -> dict[str, float]:
+    """Median and 90th percentile of the labelled frames' discrepancy, in-sample and (cross-fitted) held-out."""
+    out = {}
+    sources = {"in_sample": frames.in_sample_discrepancy}
+    if frames.heldout_proposal is not None:
+        sources["heldout"] = frames.discrepancy
+    for name, d in sources.items():
+        d = d[frames.labeled]
+        if len(d):
+            out |= {f"discrepancy_{name}_median": float(np.median(d)),
+                    f"discrepancy_{name}_p90": float(np.quantile(d, 0.9))}
+    return out
 
 
 def gate_metrics(dataset_root: Path, round_index: int, gate: str) -> dict:

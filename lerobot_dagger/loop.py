@@ -14,8 +14,9 @@ Layout of `output_dir`::
     config.json            the resolved config (`--config_path` accepts it)
     dataset/               LeRobotDataset v3 (+ meta/dagger_episodes.parquet, the per-episode table)
     train/round_XX/        LeRobot training run of round XX (checkpoints/last/pretrained_model); gated strategies
-                           add gate/ (the gate fit on rounds 0..XX, used to collect round XX+1) and, with an
-                           ensemble doubt, members/member_KK/ (the ensemble's other policies)
+                           add gate/ (the gate fit on rounds 0..XX, used to collect round XX+1), with an
+                           ensemble doubt members/member_KK/ (the ensemble's other policies), with cross-fitting
+                           folds/fold_KK/ (the fold policies)
     metrics.jsonl          one JSON object per completed round
     success_vs_labels.png  success (Wilson 95%) vs cumulative expert labels, redrawn after every round
     progress.json          completed rounds, their checkpoints and gates (what `--resume=true` continues from)
@@ -125,6 +126,10 @@ class RunConfig:
             raise ConfigError(f"seed={self.seed!r} is invalid; expected an integer >= 0")
         for part in (self.scene, self.collection, self.cost, self.train, self.eval, self.demos, self.strategy):
             part.validate()
+        folds = self.strategy.cross_fit.folds if isinstance(self.strategy, GatedConfig) else 0
+        if self.initial_dataset is None and folds > self.initial_demos:
+            raise ConfigError(f"strategy.cross_fit.folds={folds!r} is invalid with initial_demos="
+                              f"{self.initial_demos}; expected at most as many folds as round 0's episodes")
         if self.train.mode == "residual":
             expected = f"{self.policy.type}_residual"
             if self.train.residual.type != expected:
@@ -358,7 +363,7 @@ def fork_round0(src: Path, cfg: RunConfig) -> Path:
     copy_dataset(src / "dataset", staging / "dataset")
     write_info_backup(staging / "dataset", f"local/{out.name}")  # the repo id the run's own rounds use
     shutil.copytree(src / "train" / "round_00", staging / "train" / "round_00",
-                    ignore=shutil.ignore_patterns("gate", "members"))
+                    ignore=shutil.ignore_patterns("gate", "members", "folds"))
     row = next(r for r in map(json.loads, (src / "metrics.jsonl").read_text().splitlines()) if r["round"] == 0)
     row = {k: v for k, v in row.items() if not k.startswith("gate_")}
     row |= {"run": out.name, "strategy": cfg.strategy.type, "checkpoint": new}

@@ -8,6 +8,7 @@ import pytest
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.gating.bundle import GateBundle, bundle_hash
 from lerobot_dagger.gating.doubt import DoubtSettings, action_variance
+from lerobot_dagger.gating.frames import CrossFitSettings, fold_of
 from lerobot_dagger.gating.networks import GateNetSettings, Transitions, predict, train_classifier, train_twin_q
 from lerobot_dagger.gating.thresholds import OnlineQuantile, auroc, upper_quantile
 
@@ -109,3 +110,14 @@ def test_bad_doubt_settings_are_refused(kwargs, field):
 def test_bad_gate_net_settings_are_refused(kwargs, field):
     with pytest.raises(ConfigError, match=field):
         GateNetSettings(**kwargs).validate()
+
+
+@pytest.mark.parametrize("folds", [1, -2, True, 2.0])
+def test_bad_cross_fit_folds_are_refused(folds):
+    with pytest.raises(ConfigError, match="cross_fit.folds="):
+        CrossFitSettings(folds=folds).validate()
+
+
+def test_an_episode_keeps_its_fold_as_the_aggregate_grows():
+    np.testing.assert_array_equal(fold_of([0, 1, 2, 3, 4], 2), [0, 1, 0, 1, 0])
+    np.testing.assert_array_equal(fold_of([0, 1, 2], 3), fold_of([0, 1, 2, 3, 4, 5], 3)[:3])

@@ -313,6 +313,45 @@ def test_a_run_resumed_under_a_gated_strategy_fits_the_missing_gate(tiny_run, tm
     assert {e["gate_hash"] for e in extras} == {bundle_hash(progress["gates"]["1"])}
 
 
+def test_a_cross_fitted_gate_is_fit_on_the_fold_policies_discrepancies(tiny_run, tmp_path):
+    """With `cross_fit.folds=2` the gate of round 1 (fit on resume, 4 episodes) trains two fold policies, and its τ
+    is the quantile of their discrepancies on the episodes each was not trained on, not of the round's policy on
+    its own training frames; round 2's gate has its own fold policies (warm-started from round 1's)."""
+    import shutil
+
+    from lerobot_dagger.gating.bundle import GateBundle
+    from lerobot_dagger.gating.frames import CrossFitSettings, load_frame_set
+    from lerobot_dagger.gating.thresholds import upper_quantile
+    from lerobot_dagger.policy_runner import PolicyRunner
+
+    out = tmp_path / "cross_fit"
+    shutil.copytree(tiny_run, out)
+    strategy = tiny_gated_strategy("safe_dagger")
+    strategy.cross_fit = CrossFitSettings(folds=2)
+    run(tiny_run_config(out, strategy=strategy, rounds=2, eval_episodes=1, resume=True, resume_force=True))
+    progress = read_progress(out)
+    gate1, gate2 = (GateBundle.load(progress["gates"][r], "safe_dagger") for r in ("1", "2"))
+    assert [Path(f).parent.parent.parent.name for f in gate1.folds] == ["fold_00", "fold_01"]
+    assert all(Path(f, "model.safetensors").is_file() for f in gate1.folds + gate2.folds)
+    assert gate1.folds != gate2.folds
+    frames = load_frame_set(out / "dataset", [0, 1, 2, 3], PolicyRunner(progress["checkpoints"]["1"]), None,
+                            [PolicyRunner(f) for f in gate1.folds])
+    labeled = frames.labeled
+    assert gate1.thresholds["tau"] == pytest.approx(upper_quantile(frames.discrepancy[labeled], 0.2))
+    assert not np.allclose(frames.discrepancy[labeled], frames.in_sample_discrepancy[labeled])
+    assert gate1.metrics["discrepancy_heldout_median"] == pytest.approx(np.median(frames.discrepancy[labeled]))
+
+
+def test_more_folds_than_round0_episodes_are_refused_before_anything_is_written(tmp_path):
+    from lerobot_dagger.gating.frames import CrossFitSettings
+
+    strategy = tiny_gated_strategy("lazy_dagger")
+    strategy.cross_fit = CrossFitSettings(folds=3)
+    with pytest.raises(ConfigError, match="cross_fit.folds=3"):
+        run(tiny_run_config(tmp_path / "out", strategy=strategy))
+    assert not (tmp_path / "out").exists()
+
+
 def test_reevaluation_evaluates_each_round_once_and_resumes_from_its_cache(tiny_run):
     """Every round's checkpoint on more held-out seeds, in round order, cached in the run's folder; a second call
     evaluates nothing again, and a cache cut short (a killed benchmark) is completed with the missing round only."""

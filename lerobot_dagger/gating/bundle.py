@@ -36,8 +36,11 @@ class GateBundle:
         thresholds: name → value, fit from data (e.g. {"tau": 0.21, "chi": 0.004}).
         metrics: the fit's numbers (frames, positive fraction, validation accuracy / AUROC, ...).
         nets: name → trained network (`networks.DiscrepancyClassifier` / `networks.TwinQ`).
-        members: for an ensemble doubt, the other members' checkpoints (saved relative to the gate folder when
-            inside the run folder; `load` makes them absolute again).
+        members: for an ensemble doubt, the other members' checkpoints.
+        folds: with cross-fitting, the fold policies' checkpoints (fold k's not trained on fold k; the next
+            round's warm-start from them).
+
+    Checkpoints are saved relative to the gate folder; `load` makes them absolute again.
     """
 
     strategy: str
@@ -46,6 +49,7 @@ class GateBundle:
     metrics: dict = field(default_factory=dict)
     nets: dict[str, nn.Module] = field(default_factory=dict)
     members: list[str] = field(default_factory=list)
+    folds: list[str] = field(default_factory=list)
 
     def save(self, folder: str | Path) -> Path:
         """Write the bundle to `folder` (replaced whole: written beside it, then renamed into place)."""
@@ -55,10 +59,10 @@ class GateBundle:
         tmp = folder.with_name(folder.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
-        members = [os.path.relpath(Path(m).resolve(), folder.resolve()) for m in self.members]
         meta = {"strategy": self.strategy, "feature_keys": self.feature_keys, "thresholds": self.thresholds,
                 "metrics": self.metrics, "nets": {name: net.spec for name, net in self.nets.items()},
-                "members": members}
+                **{name: [os.path.relpath(Path(c).resolve(), folder.resolve()) for c in getattr(self, name)]
+                   for name in ("members", "folds")}}
         (tmp / GATE_JSON).write_text(json.dumps(meta, indent=2, sort_keys=True))
         if self.nets:
             tensors = {f"{name}.{k}": v.contiguous() for name, net in self.nets.items()
@@ -88,8 +92,8 @@ class GateBundle:
                 prefix = name + "."
                 net.load_state_dict({k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)})
                 nets[name] = net.eval()
-        members = [str((folder / m).resolve()) for m in meta.get("members", [])]
-        return cls(meta["strategy"], meta["feature_keys"], meta["thresholds"], meta["metrics"], nets, members)
+        members, folds = ([str((folder / c).resolve()) for c in meta.get(name, [])] for name in ("members", "folds"))
+        return cls(meta["strategy"], meta["feature_keys"], meta["thresholds"], meta["metrics"], nets, members, folds)
 
 
 def bundle_hash(folder: str | Path) -> str:

@@ -2,8 +2,11 @@
 policy's own proposal (and doubt) at each of them.
 
 Gates are fit after a round's policy is trained, on the frames it was trained on (rounds 0..r), so their
-thresholds describe the policy that will act next: discrepancy = ‖π_r(s) − a*(s)‖ (L2 over the 14 action dims,
-the unit of `hg_dagger`'s gate) with a*(s) the recorded expert label.
+thresholds describe the policy that will act next: discrepancy = ‖π(s) − a*(s)‖ (L2 over the 14 action dims, the
+unit of `hg_dagger`'s gate) with a*(s) the recorded expert label. On its own training frames π_r is closer to the
+labels than on the states it meets when it acts, so with `CrossFitSettings.folds` = K ≥ 2 the discrepancy is
+cross-fitted: the episodes are split into K folds (episode index mod K, the same split every round) and each
+fold's frames get the proposal of a policy trained on the other folds only (`gate_training.train_folds`).
 """
 
 from __future__ import annotations
@@ -24,6 +27,25 @@ _BATCH = 512
 
 
 @dataclass
+class CrossFitSettings:
+    """Where the discrepancies a gate is fit on come from (`--strategy.cross_fit.*`)."""
+
+    # 0: the round's policy on the frames it was trained on (in-sample). K >= 2: K more policies per round, fold k's
+    # trained (LeRobot's trainer, the round's steps) on the episodes outside fold k, propose on fold k's frames.
+    folds: int = 0
+
+    def validate(self) -> None:
+        if not isinstance(self.folds, int) or isinstance(self.folds, bool) or self.folds < 0 or self.folds == 1:
+            raise ConfigError(f"cross_fit.folds={self.folds!r} is invalid; expected 0 (in-sample) or an integer >= 2")
+
+
+def fold_of(episodes, folds: int) -> np.ndarray:
+    """Fold of each episode index (episode mod `folds`): fixed across rounds, so a warm-started fold policy never
+    trains on its own fold."""
+    return np.asarray(episodes, dtype=np.int64) % folds
+
+
+@dataclass
 class FrameSet:
     """Frames of the aggregate (N rows, ordered by episode then frame).
 
@@ -33,6 +55,8 @@ class FrameSet:
         expert: (N, 14) the expert's label (NaN where none was recorded).
         executed: (N, 14) the executed action.
         proposal: (N, 14) the new policy's first action at the frame.
+        heldout_proposal: (N, 14) with cross-fitting, the first action of the fold policy not trained on the
+            frame's episode; None in-sample.
         intervention: (N,) bool; last: (N,) bool, the episode's last frame; success: (N,) bool, its episode's.
         doubt: (N,) the new policy's doubt (None when the strategy uses none).
     """
@@ -49,6 +73,7 @@ class FrameSet:
     last: np.ndarray
     success: np.ndarray
     doubt: np.ndarray | None = None
+    heldout_proposal: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.episode)
@@ -60,7 +85,15 @@ class FrameSet:
 
     @property
     def discrepancy(self) -> np.ndarray:
-        """(N,) ‖proposal − expert‖ (NaN where there is no label)."""
+        """(N,) the discrepancy thresholds are fit on: ‖heldout_proposal − expert‖ when cross-fitted, else
+        `in_sample_discrepancy` (NaN where there is no label)."""
+        if self.heldout_proposal is None:
+            return self.in_sample_discrepancy
+        return np.linalg.norm(self.heldout_proposal - self.expert, axis=1)
+
+    @property
+    def in_sample_discrepancy(self) -> np.ndarray:
+        """(N,) ‖proposal − expert‖: the new policy on frames it was trained on (NaN where there is no label)."""
         return np.linalg.norm(self.proposal - self.expert, axis=1)
 
     def next_rows(self) -> np.ndarray:
@@ -83,10 +116,16 @@ def read_frames(root: Path, episodes: list[int], keys: list[str]) -> pd.DataFram
     return df.sort_values(["episode_index", "frame_index"]).reset_index(drop=True)
 
 
-def load_frame_set(root: Path, episodes: list[int], policy, doubt=None) -> FrameSet:
-    """The `FrameSet` of `episodes`, with `policy`'s (a `PolicyRunner`) proposals and, with `doubt` (a
-    `doubt.DoubtEstimator`), its doubts. The policy's inputs must be state vectors (gates on camera policies read
-    the state, but the proposals would need decoded video: refused with a `ConfigError`)."""
+def _first_actions(policy, inputs: dict[str, np.ndarray], rows: np.ndarray) -> np.ndarray:
+    return np.concatenate([policy.first_actions({k: v[rows[i:i + _BATCH]] for k, v in inputs.items()})
+                           for i in range(0, len(rows), _BATCH)])
+
+
+def load_frame_set(root: Path, episodes: list[int], policy, doubt=None, folds=None) -> FrameSet:
+    """The `FrameSet` of `episodes`, with `policy`'s (a `PolicyRunner`) proposals, with `doubt` (a
+    `doubt.DoubtEstimator`) its doubts, and with `folds` (K `PolicyRunner`s, fold k's not trained on the
+    episodes of `fold_of(·, K) == k`) the held-out proposals. The policy's inputs must be state vectors (gates on
+    camera policies read the state, but the proposals would need decoded video: refused with a `ConfigError`)."""
     images = [k for k in policy.input_keys if k.startswith(schema.OBS_IMAGES)]
     if images:
         raise ConfigError(f"gated strategies fit their gates on state observations; the policy reads {images}")
@@ -100,8 +139,15 @@ def load_frame_set(root: Path, episodes: list[int], policy, doubt=None) -> Frame
     n = len(df)
     nan = np.full((n, schema.ACTION_DIM), np.nan, np.float32)
     inputs = {k: _stack(df[k]) for k in policy.input_keys}
-    proposal = np.concatenate([policy.first_actions({k: v[i:i + _BATCH] for k, v in inputs.items()})
-                               for i in range(0, n, _BATCH)])
+    proposal = _first_actions(policy, inputs, np.arange(n))
+    heldout = None
+    if folds:
+        heldout = np.empty_like(proposal)
+        fold = fold_of(ep, len(folds))
+        for k, fold_policy in enumerate(folds):
+            rows = np.flatnonzero(fold == k)
+            if len(rows):
+                heldout[rows] = _first_actions(fold_policy, inputs, rows)
     doubts = None
     if doubt is not None:
         doubt.reset(0)
@@ -118,7 +164,7 @@ def load_frame_set(root: Path, episodes: list[int], policy, doubt=None) -> Frame
         proposal=proposal,
         intervention=np.stack(df[schema.INTERVENTION].to_numpy()).reshape(-1).astype(bool)
         if schema.INTERVENTION in df else np.zeros(n, bool),
-        last=last, success=success, doubt=doubts,
+        last=last, success=success, doubt=doubts, heldout_proposal=heldout,
     )
 
 

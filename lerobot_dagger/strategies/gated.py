@@ -5,8 +5,10 @@ learned gate instead of (only) the action discrepancy a human sees. Its config i
 after round r's policy is trained, the loop (`gate_training`) hands it the aggregate's frames with the new
 policy's proposals (and doubts, `gating.doubt`) and saves the returned `GateBundle` next to the checkpoint; round
 r + 1's strategy instances get it. Every threshold is fit there, from data; each config names its fit's
-parameters. Each bundle also stores `thresholds["discrepancy"]`: the discrepancy above which a state counts as
-one the learner gets wrong, the ground truth of the gate's per-round accuracy / AUROC.
+parameters. The discrepancies they are fit on are the new policy's on its own training frames, or with
+`cross_fit.folds` ≥ 2 those of policies that did not train on the frame (`gating.frames`), the regime the policy
+acts in on the states it visits. Each bundle also stores `thresholds["discrepancy"]`: the discrepancy above which
+a state counts as one the learner gets wrong, the ground truth of the gate's per-round accuracy / AUROC.
 
 Frames under the expert because the gate fired are interventions (`intervention=True`, `segment=RECOVERY`) and
 labels; the learner's frames keep its own actions (as `hg_dagger`). `gate_score` holds each strategy's gate
@@ -23,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lerobot_dagger.gating.frames import CrossFitSettings
 from lerobot_dagger.gating.networks import GateNetSettings
 from lerobot_dagger.schema import ControlSource, Segment
 from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, require
@@ -39,6 +42,8 @@ class GatedConfig(StrategyConfig, abc.ABC):
 
     # The gate network and its training (strategies without one ignore it).
     gate_net: GateNetSettings = field(default_factory=GateNetSettings)
+    # Where the fit's discrepancies come from: in-sample (folds=0) or cross-fitted fold policies.
+    cross_fit: CrossFitSettings = field(default_factory=CrossFitSettings)
 
     @property
     def needs_signals(self) -> bool:
@@ -46,6 +51,7 @@ class GatedConfig(StrategyConfig, abc.ABC):
 
     def validate(self) -> None:
         self.gate_net.validate()
+        self.cross_fit.validate()
         if self.doubt_settings is not None:
             self.doubt_settings.validate()
 
