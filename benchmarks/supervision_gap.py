@@ -12,7 +12,9 @@ What it does, for round R of `--run` (a `lerobot-dagger run` output folder):
      of round R, predicts the learner's fresh action (the first action of a chunk planned at the frame's
      observation, what the gates compare) and takes its L2 distance to the expert's action (`expert_action`;
      `action` on demonstration frames), as `strategies.base.action_discrepancy`;
-  3. prints the quantiles (10/50/90%) of that distance on the training frames, on round R's frames where the expert
+  3. with a cross-fitted gate (`--strategy.cross_fit.folds`), the same at the training frames by the fold policy
+     that did not train on each frame's episode (what the thresholds were fit on);
+  4. prints the quantiles (10/50/90%) of that distance on the training frames, on round R's frames where the expert
      was in control and where the learner was, the share of the training frames and of the learner's own frames
      above each threshold, and the round's takeovers (count, median length).
 
@@ -61,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from lerobot_dagger.gating.frames import read_frames
+    from lerobot_dagger.gating.bundle import GateBundle
+    from lerobot_dagger.gating.frames import fold_of, read_frames
     from lerobot_dagger.loop import read_progress
     from lerobot_dagger.policy_runner import PolicyRunner
     from lerobot_dagger.provenance import read_episode_table
@@ -70,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.run / "progress.json").is_file():
         ap.error(f"--run {args.run}: not a lerobot-dagger run folder (no progress.json)")
     torch.set_num_threads(args.threads)
-    checkpoints = read_progress(args.run)["checkpoints"]
+    progress = read_progress(args.run)
+    checkpoints = progress["checkpoints"]
     table = read_episode_table(args.run / "dataset")
     rounds = sorted(set(table["dagger_round"].tolist()))
     if args.round < 1 or args.round not in rounds or str(args.round - 1) not in checkpoints:
@@ -84,8 +88,20 @@ def main(argv: list[str] | None = None) -> int:
                                                            "dagger_round", "control_source", "expert_labeled"])
 
     obs = {k: np.stack(frames[k].to_numpy()).astype(np.float32) for k in runner.input_keys}
-    fresh = np.concatenate([runner.first_actions({k: v[i : i + 2048] for k, v in obs.items()})
-                            for i in range(0, len(frames), 2048)])
+
+    def first_actions(policy, rows: np.ndarray) -> np.ndarray:
+        return np.concatenate([policy.first_actions({k: v[rows[i : i + 2048]] for k, v in obs.items()})
+                               for i in range(0, len(rows), 2048)])
+
+    fresh = first_actions(runner, np.arange(len(frames)))
+    gate = progress.get("gates", {}).get(str(args.round - 1))
+    folds = GateBundle.load(gate).folds if gate else []
+    heldout = None
+    if folds:
+        heldout = np.empty_like(fresh)
+        fold = fold_of(frames["episode_index"].to_numpy(), len(folds))
+        for k, checkpoint in enumerate(folds):
+            heldout[fold == k] = first_actions(PolicyRunner(checkpoint), np.flatnonzero(fold == k))
     expert = np.stack(frames["expert_action"].to_numpy()).astype(np.float64)
     label = np.stack(frames["action"].to_numpy()).astype(np.float64)
     expert = np.where(np.isnan(expert), label, expert)  # demonstrations: the label is the expert's action
@@ -93,20 +109,25 @@ def main(argv: list[str] | None = None) -> int:
     rnd = frames["dagger_round"].to_numpy().reshape(-1)
     source = frames["control_source"].to_numpy().reshape(-1)
     labeled = frames["expert_labeled"].to_numpy().reshape(-1).astype(bool)
-    sets = {"training frames (rounds < R, labelled)": (rnd < args.round) & labeled,
+    train = (rnd < args.round) & labeled
+    sets = {"training frames (rounds < R, labelled)": train,
             "round R, expert in control": (rnd == args.round) & (source == int(ControlSource.EXPERT)),
             "round R, learner in control": (rnd == args.round) & (source == int(ControlSource.POLICY))}
     print(f"learner {checkpoints[str(args.round - 1)]} on {args.run} round {args.round} "
           f"({params.get('type')}); L2 of fresh action - expert action over the 14 action dims")
     print(f"thresholds in force: {json.dumps({k: round(v, 4) for k, v in thresholds.items()})}")
     result = {"run": str(args.run), "round": args.round, "thresholds": thresholds, "sets": {}}
+    gaps = dict.fromkeys(sets, gap)
+    if heldout is not None:
+        name = f"training frames, held-out ({len(folds)} folds)"
+        sets[name], gaps[name] = train, np.linalg.norm(heldout - expert, axis=1)
     print(f"{'frames':<42}{'n':>7}{'q10':>8}{'q50':>8}{'q90':>8}")
     for name, mask in sets.items():
         if mask.any():
-            q = np.quantile(gap[mask], [0.1, 0.5, 0.9])
+            q = np.quantile(gaps[name][mask], [0.1, 0.5, 0.9])
             result["sets"][name] = {"frames": int(mask.sum()), "quantiles": q.tolist()}
             print(f"{name:<42}{int(mask.sum()):>7}{q[0]:>8.4f}{q[1]:>8.4f}{q[2]:>8.4f}")
-    train, learner = sets["training frames (rounds < R, labelled)"], sets["round R, learner in control"]
+    learner = sets["round R, learner in control"]
     for name, value in thresholds.items():  # a supervised frame is >= the hand-back threshold by construction
         line = f"{name} = {value:.4f}: above {np.mean(gap[train] > value):.1%} of the training frames"
         if learner.any():

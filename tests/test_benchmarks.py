@@ -259,13 +259,19 @@ def test_generalization_gap_re_makes_the_training_demos_and_refuses_other_expert
 
 def test_supervision_gap_reads_a_gated_round_against_its_thresholds(tmp_path, capsys):
     """Every round-1 frame is counted once, under the expert or the learner; the thresholds printed are the ones
-    recorded with the round's episodes; the takeovers add up to the expert's frames; a round without a previous
+    recorded with the round's episodes; the takeovers add up to the expert's frames; with a cross-fitted gate the
+    fold policies' discrepancy on the training frames is the one the gate was fit on; a round without a previous
     checkpoint is refused naming it."""
+    from lerobot_dagger.gating.bundle import GateBundle
+    from lerobot_dagger.gating.frames import CrossFitSettings
+    from lerobot_dagger.loop import read_progress
     from lerobot_dagger.schema import ControlSource
 
     gap = _script("supervision_gap")
     out = tmp_path / "run"
-    run(tiny_run_config(out, strategy=tiny_gated_strategy("lazy_dagger"), eval_episodes=1))
+    strategy = tiny_gated_strategy("lazy_dagger")
+    strategy.cross_fit = CrossFitSettings(folds=2)
+    run(tiny_run_config(out, strategy=strategy, eval_episodes=1))
     assert gap.main(["--run", str(out), "--out", str(tmp_path / "gap.json")]) == 0
     result = json.loads((tmp_path / "gap.json").read_text())
     table = read_episode_table(out / "dataset")
@@ -278,6 +284,9 @@ def test_supervision_gap_reads_a_gated_round_against_its_thresholds(tmp_path, ca
     expert = int((round1.control_source.to_numpy().reshape(-1) == int(ControlSource.EXPERT)).sum())
     assert sum(result["takeovers"]) == expert
     assert result["sets"]["training frames (rounds < R, labelled)"]["frames"] == int((frames.dagger_round == 0).sum())
+    fit = GateBundle.load(read_progress(out)["gates"]["0"]).metrics
+    heldout = result["sets"]["training frames, held-out (2 folds)"]
+    assert heldout["quantiles"][1] == pytest.approx(fit["discrepancy_heldout_median"], rel=1e-4)
     assert "thresholds in force" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         gap.main(["--run", str(out), "--round", "2"])

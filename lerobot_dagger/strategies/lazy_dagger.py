@@ -6,10 +6,10 @@ discrepancy above τ_sup (P(unsafe) > `decision`); it hands back only when the *
 falls below τ_auto < τ_sup. While the expert supervises, its executed arm-joint targets get Gaussian noise σ
 (`noise_std`, rad; grippers untouched), widening the states the labels cover; the stored labels are clean.
 
-Fit (`fit_gate`): τ_sup is the (1 − `unsafe_fraction`) quantile of the new policy's discrepancy on the
-aggregate's labelled frames, unless set (`tau_sup`); τ_auto = `auto_ratio` · τ_sup unless set (`tau_auto`). The
-thresholds here are L2 distances; the reference code's relative τ_auto of 0.25 applies to squared distances, i.e.
-0.5 in these units (the default). `gate_score` = P(unsafe).
+Fit (`fit_gate`): τ_sup is the (1 − `unsafe_fraction`) quantile of the new policy's discrepancy on the aggregate's
+labelled frames (out-of-sample with `cross_fit.folds`, `gating.frames`), unless set (`tau_sup`); τ_auto =
+`auto_ratio` · τ_sup unless set (`tau_auto`). The thresholds here are L2 distances; the reference code's relative
+τ_auto of 0.25 applies to squared distances, i.e. 0.5 in these units (the default). `gate_score` = P(unsafe).
 """
 
 from __future__ import annotations

@@ -5,9 +5,10 @@ A safety classifier predicts, from the state alone, whether the learner's action
 Wherever it says unsafe (P(unsafe) > `decision`) the expert acts and labels; elsewhere the learner acts. No
 hysteresis: control follows the classifier step by step (LazyDAgger's comparison point for context switches).
 
-Fit after every round (`fit_gate`): τ is the (1 − `unsafe_fraction`) quantile of the new policy's discrepancy on
-the aggregate's labelled frames (LazyDAgger's code labels about 20% of the data unsafe); the classifier is an MLP
-(`gate_net`) trained on those frames with class-balanced BCE. `gate_score` = P(unsafe).
+Fit after every round (`fit_gate`): τ is the (1 − `unsafe_fraction`) quantile of the new policy's discrepancy on the
+aggregate's labelled frames (out-of-sample with `cross_fit.folds`, `gating.frames`; LazyDAgger's code labels about
+20% of the data unsafe); the classifier is an MLP (`gate_net`) trained on those frames with class-balanced BCE.
+`gate_score` = P(unsafe).
 """
 
 from __future__ import annotations
