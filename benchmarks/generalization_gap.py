@@ -34,9 +34,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 
-GROUPS = {"left joints": slice(0, 6), "left gripper": slice(6, 7), "right joints": slice(7, 13),
-          "right gripper": slice(13, 14)}
-
 
 def expert_episode(env, expert, runner, seed: int, post_success_steps: int):
     """The expert from `reset(seed)`: (policy input frames batched (T, ...), (T, 14) executed actions, T phases)."""
@@ -72,9 +69,11 @@ def chunk_errors(runner, batch: dict, actions: np.ndarray, std: np.ndarray) -> n
 
 def summary(errors: list[np.ndarray], phases: list[tuple[str, str]]) -> dict:
     """Mean error overall, per action group and per phase of each arm (with the number of states)."""
+    from lerobot_dagger.schema import ACTION_GROUPS
+
     e = np.concatenate(errors)
     out = {"states": len(e), "error": float(e.mean()),
-           "groups": {g: float(e[:, s].mean()) for g, s in GROUPS.items()}, "phases": {}}
+           "groups": {g: float(e[:, s].mean()) for g, s in ACTION_GROUPS.items()}, "phases": {}}
     for i, arm in enumerate(("left", "right")):
         names = np.array([p[i] for p in phases])
         out["phases"][arm] = {n: [int((names == n).sum()), float(e[names == n].mean())] for n in sorted(set(names))}
@@ -150,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
           f"eval_seeds({cfg.seed}, {args.heldout})")
     print(f"{'':<22}{'train':>8}{'heldout':>9}{'ratio':>7}")
     rows = [("all", train["error"], held["error"])]
-    rows += [(g, train["groups"][g], held["groups"][g]) for g in GROUPS]
+    rows += [(g, train["groups"][g], held["groups"][g]) for g in train["groups"]]
     for arm in ("left", "right"):
         for ph, (n, e) in held["phases"][arm].items():
             tr = train["phases"][arm].get(ph)

@@ -16,7 +16,9 @@ What it does, for round R of `--run` (a `lerobot-dagger run` output folder):
      that did not train on each frame's episode (what the thresholds were fit on);
   4. prints the quantiles (10/50/90%) of that distance on the training frames, on round R's frames where the expert
      was in control and where the learner was, the share of the training frames and of the learner's own frames
-     above each threshold, and the round's takeovers (count, median length).
+     above each threshold, each action group's share of the squared distance on the learner's own frames above
+     `thresholds["discrepancy"]` (which part of the action it gets wrong there), and the round's takeovers
+     (count, median length).
 
 Usage:
     MUJOCO_GL=egl python benchmarks/supervision_gap.py --run RUN [--round 1]
@@ -68,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot_dagger.loop import read_progress
     from lerobot_dagger.policy_runner import PolicyRunner
     from lerobot_dagger.provenance import read_episode_table
-    from lerobot_dagger.schema import ControlSource
+    from lerobot_dagger.schema import ACTION_GROUPS, ControlSource
 
     if not (args.run / "progress.json").is_file():
         ap.error(f"--run {args.run}: not a lerobot-dagger run folder (no progress.json)")
@@ -133,6 +135,13 @@ def main(argv: list[str] | None = None) -> int:
         if learner.any():
             line += f", {np.mean(gap[learner] > value):.1%} of the learner's own frames"
         print(line)
+    wrong = learner & (gap > thresholds.get("discrepancy", np.inf))
+    if wrong.any():
+        squared = ((fresh - expert)[wrong] ** 2).sum(axis=0)
+        shares = {g: float(squared[s].sum() / squared.sum()) for g, s in ACTION_GROUPS.items()}
+        result["wrong_learner_frames"] = {"frames": int(wrong.sum()), "shares": shares}
+        print(f"learner's own frames above discrepancy ({int(wrong.sum())}), share of the squared distance: "
+              + ", ".join(f"{g} {v:.0%}" for g, v in shares.items()))
     this = rnd == args.round
     takeovers = run_lengths(source[this] == int(ControlSource.EXPERT), frames["episode_index"].to_numpy()[this])
     if takeovers:

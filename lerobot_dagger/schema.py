@@ -62,6 +62,9 @@ MOTOR_NAMES = [
 #: Indices of the 12 arm joints in a (14,) action / state (everything but the two grippers, 6 and 13).
 ARM_JOINT_DIMS = [i for i, name in enumerate(MOTOR_NAMES) if not name.endswith("_gripper")]
 GRIPPER_DIMS = tuple(i for i, name in enumerate(MOTOR_NAMES) if name.endswith("_gripper"))
+#: The (14,) action's parts by arm: each arm's six joints and its gripper.
+ACTION_GROUPS = {"left joints": slice(0, 6), "left gripper": slice(6, 7), "right joints": slice(7, 13),
+                 "right gripper": slice(13, 14)}
 
 
 class ControlSource(IntEnum):

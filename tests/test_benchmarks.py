@@ -270,7 +270,8 @@ def test_supervision_gap_reads_a_gated_round_against_its_thresholds(tmp_path, ca
     gap = _script("supervision_gap")
     out = tmp_path / "run"
     strategy = tiny_gated_strategy("lazy_dagger")
-    strategy.cross_fit = CrossFitSettings(folds=2)
+    # thresholds every learner frame exceeds, so that the action groups' shares are printed
+    strategy.cross_fit, strategy.tau_sup, strategy.tau_auto = CrossFitSettings(folds=2), 1e-4, 5e-5
     run(tiny_run_config(out, strategy=strategy, eval_episodes=1))
     assert gap.main(["--run", str(out), "--out", str(tmp_path / "gap.json")]) == 0
     result = json.loads((tmp_path / "gap.json").read_text())
@@ -287,6 +288,7 @@ def test_supervision_gap_reads_a_gated_round_against_its_thresholds(tmp_path, ca
     fit = GateBundle.load(read_progress(out)["gates"]["0"]).metrics
     heldout = result["sets"]["training frames, held-out (2 folds)"]
     assert heldout["quantiles"][1] == pytest.approx(fit["discrepancy_heldout_median"], rel=1e-4)
+    assert sum(result["wrong_learner_frames"]["shares"].values()) == pytest.approx(1.0)
     assert "thresholds in force" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         gap.main(["--run", str(out), "--round", "2"])
