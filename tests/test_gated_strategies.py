@@ -70,6 +70,20 @@ def test_safe_dagger_takes_over_where_the_classifier_says_unsafe(unsafe_where_x0
     assert safe.source == ControlSource.POLICY and safe.gate_score < 0.1
 
 
+def test_a_takeover_lasts_min_takeover_steps_then_the_gate_decides_again(unsafe_where_x0_positive):
+    """One unsafe state, then safe ones: SafeDAgger hands back at once by default, after 3 expert steps with
+    `min_takeover_steps=3`; the next takeover is held again (the count restarts), and episodes start afresh."""
+    gate = _bundle("safe_dagger", {"tau": 0.5}, {"classifier": unsafe_where_x0_positive})
+    sequence = [2.0, -2.0, -2.0, -2.0, -2.0, 2.0, -2.0, -2.0]
+    for hold, expected in [(0, "EPPPPEPP"), (3, "EEEPPEEE")]:
+        s = make_strategy(SafeDAggerConfig(min_takeover_steps=hold), 1, gate)
+        for _ in range(2):
+            s.reset(np.random.default_rng(0))
+            got = "".join("E" if s.decide(A, A, _signals(x)).source == ControlSource.EXPERT else "P" for x in sequence)
+            assert got == expected
+            assert s.episode_stats()["switches_to_expert"] == 2
+
+
 def test_lazy_dagger_hysteresis_holds_between_tau_auto_and_tau_sup(unsafe_where_x0_positive):
     gate = _bundle("lazy_dagger", {"tau_sup": 0.4, "tau_auto": 0.1}, {"classifier": unsafe_where_x0_positive})
     s = make_strategy(LazyDAggerConfig(noise_std=0.05), 1, gate)
@@ -135,6 +149,7 @@ def test_thrifty_dagger_refits_its_thresholds_after_every_episode():
     (lambda: LazyDAggerConfig(auto_ratio=1.0), "strategy.auto_ratio=1.0"),
     (lambda: LazyDAggerConfig(noise_std=-0.1), "strategy.noise_std=-0.1"),
     (lambda: SafeDAggerConfig(unsafe_fraction=0.0), "strategy.unsafe_fraction=0.0"),
+    (lambda: LazyDAggerConfig(min_takeover_steps=-1), "strategy.min_takeover_steps=-1"),
 ])
 def test_bad_parameters_are_refused_naming_the_field(config, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):

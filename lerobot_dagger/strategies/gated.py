@@ -10,6 +10,11 @@ parameters. The discrepancies they are fit on are the new policy's on its own tr
 acts in on the states it visits. Each bundle also stores `thresholds["discrepancy"]`: the discrepancy above which
 a state counts as one the learner gets wrong, the ground truth of the gate's per-round accuracy / AUROC.
 
+A takeover lasts at least `min_takeover_steps` steps whatever the gate says meanwhile (0, the default, is the
+papers' rules: SafeDAgger hands back at the first safe step, LazyDAgger once the learner agrees): a takeover cut
+after a step or two labels the state where the learner went wrong but not the recovery after it (at a premature
+grasp, the expert's "stay open" without its closing a few steps later), which is what a chunking policy needs.
+
 Frames under the expert because the gate fired are interventions (`intervention=True`, `segment=RECOVERY`) and
 labels; the learner's frames keep its own actions (as `hg_dagger`). `gate_score` holds each strategy's gate
 signal (its docstring says which). While the expert is in control, the learner's action compared with the expert's
@@ -44,6 +49,8 @@ class GatedConfig(StrategyConfig, abc.ABC):
     gate_net: GateNetSettings = field(default_factory=GateNetSettings)
     # Where the fit's discrepancies come from: in-sample (folds=0) or cross-fitted fold policies.
     cross_fit: CrossFitSettings = field(default_factory=CrossFitSettings)
+    # Steps the expert keeps control after a takeover before the gate may hand back (0 = the strategy's own rule).
+    min_takeover_steps: int = 0
 
     @property
     def needs_signals(self) -> bool:
@@ -52,6 +59,9 @@ class GatedConfig(StrategyConfig, abc.ABC):
     def validate(self) -> None:
         self.gate_net.validate()
         self.cross_fit.validate()
+        m = self.min_takeover_steps
+        require(isinstance(m, int) and not isinstance(m, bool) and m >= 0,
+                f"strategy.min_takeover_steps={m!r} is invalid; expected an integer >= 0 (steps)")
         if self.doubt_settings is not None:
             self.doubt_settings.validate()
 
@@ -73,6 +83,7 @@ class GatedStrategy(Strategy):
     def reset(self, rng):
         self.rng = rng
         self.expert_in_control = False
+        self.takeover_steps = 0
         self.stats = {"steps": 0, "steps_gated": 0, "switches_to_expert": 0, "switches_back": 0}
 
     def learner_action(self, policy_action, signals) -> np.ndarray:
@@ -87,13 +98,18 @@ class GatedStrategy(Strategy):
         self.stats["steps_gated"] += 1
         if not self.expert_in_control:
             self.stats["switches_to_expert"] += 1
+            self.takeover_steps = 0
             if reason is not None:
                 self.stats[f"switches_to_{reason}"] = self.stats.get(f"switches_to_{reason}", 0) + 1
         self.expert_in_control = True
+        self.takeover_steps += 1
         return Decision(ControlSource.EXPERT, labeled=True, intervention=True, gate_score=score,
                         segment=Segment.RECOVERY)
 
     def learner(self, score: float) -> Decision:
+        """The learner acts, unless the current takeover is younger than `min_takeover_steps` (the expert holds)."""
+        if self.expert_in_control and self.takeover_steps < self.config.min_takeover_steps:
+            return self.expert(score)
         self.stats["steps"] += 1
         if self.expert_in_control:
             self.stats["switches_back"] += 1
