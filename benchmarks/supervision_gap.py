@@ -17,8 +17,9 @@ What it does, for round R of `--run` (a `lerobot-dagger run` output folder):
   4. prints the quantiles (10/50/90%) of that distance on the training frames, on round R's frames where the expert
      was in control and where the learner was, the share of the training frames and of the learner's own frames
      above each threshold, each action group's share of the squared distance on the learner's own frames above
-     `thresholds["discrepancy"]` (which part of the action it gets wrong there), and the round's takeovers
-     (count, median length).
+     `thresholds["discrepancy"]` (which part of the action it gets wrong there), per gripper the share of labels
+     that command it closed (opening < 0.5) among the training labels and among round R's new labels, and the
+     round's takeovers (count, median length).
 
 Usage:
     MUJOCO_GL=egl python benchmarks/supervision_gap.py --run RUN [--round 1]
@@ -70,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot_dagger.loop import read_progress
     from lerobot_dagger.policy_runner import PolicyRunner
     from lerobot_dagger.provenance import read_episode_table
-    from lerobot_dagger.schema import ACTION_GROUPS, ControlSource
+    from lerobot_dagger.schema import ACTION_GROUPS, GRIPPER_DIMS, MOTOR_NAMES, ControlSource
 
     if not (args.run / "progress.json").is_file():
         ap.error(f"--run {args.run}: not a lerobot-dagger run folder (no progress.json)")
@@ -142,6 +143,12 @@ def main(argv: list[str] | None = None) -> int:
         result["wrong_learner_frames"] = {"frames": int(wrong.sum()), "shares": shares}
         print(f"learner's own frames above discrepancy ({int(wrong.sum())}), share of the squared distance: "
               + ", ".join(f"{g} {v:.0%}" for g, v in shares.items()))
+    new_labels = (rnd == args.round) & labeled
+    closed = {MOTOR_NAMES[g]: [float(np.mean(expert[m, g] < 0.5)) if m.any() else float("nan")
+                               for m in (train, new_labels)] for g in GRIPPER_DIMS}
+    result["closed_label_share"] = closed
+    print(f"labels commanding a gripper closed (training / round R's {int(new_labels.sum())} new): "
+          + ", ".join(f"{name} {a:.0%} / {b:.0%}" for name, (a, b) in closed.items()))
     this = rnd == args.round
     takeovers = run_lengths(source[this] == int(ControlSource.EXPERT), frames["episode_index"].to_numpy()[this])
     if takeovers:

@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from fixtures import data_frames, tiny_gated_strategy, tiny_run_config
 
@@ -289,6 +290,8 @@ def test_supervision_gap_reads_a_gated_round_against_its_thresholds(tmp_path, ca
     heldout = result["sets"]["training frames, held-out (2 folds)"]
     assert heldout["quantiles"][1] == pytest.approx(fit["discrepancy_heldout_median"], rel=1e-4)
     assert sum(result["wrong_learner_frames"]["shares"].values()) == pytest.approx(1.0)
+    demo_actions = np.stack(frames[frames.dagger_round == 0]["action"].to_numpy())
+    assert result["closed_label_share"]["right_gripper"][0] == pytest.approx(np.mean(demo_actions[:, 13] < 0.5))
     assert "thresholds in force" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         gap.main(["--run", str(out), "--round", "2"])
