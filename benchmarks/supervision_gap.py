@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from lerobot_dagger.gating.bundle import GateBundle
-    from lerobot_dagger.gating.frames import fold_of, read_frames
+    from lerobot_dagger.gating.frames import first_actions, heldout_proposals, read_frames
     from lerobot_dagger.loop import read_progress
     from lerobot_dagger.policy_runner import PolicyRunner
     from lerobot_dagger.provenance import read_episode_table
@@ -91,20 +91,12 @@ def main(argv: list[str] | None = None) -> int:
                                                            "dagger_round", "control_source", "expert_labeled"])
 
     obs = {k: np.stack(frames[k].to_numpy()).astype(np.float32) for k in runner.input_keys}
-
-    def first_actions(policy, rows: np.ndarray) -> np.ndarray:
-        return np.concatenate([policy.first_actions({k: v[rows[i : i + 2048]] for k, v in obs.items()})
-                               for i in range(0, len(rows), 2048)])
-
-    fresh = first_actions(runner, np.arange(len(frames)))
+    fresh = first_actions(runner, obs)
     gate = progress.get("gates", {}).get(str(args.round - 1))
     folds = GateBundle.load(gate).folds if gate else []
     heldout = None
     if folds:
-        heldout = np.empty_like(fresh)
-        fold = fold_of(frames["episode_index"].to_numpy(), len(folds))
-        for k, checkpoint in enumerate(folds):
-            heldout[fold == k] = first_actions(PolicyRunner(checkpoint), np.flatnonzero(fold == k))
+        heldout = heldout_proposals([PolicyRunner(c) for c in folds], obs, frames["episode_index"].to_numpy())
     expert = np.stack(frames["expert_action"].to_numpy()).astype(np.float64)
     label = np.stack(frames["action"].to_numpy()).astype(np.float64)
     expert = np.where(np.isnan(expert), label, expert)  # demonstrations: the label is the expert's action

@@ -116,9 +116,24 @@ def read_frames(root: Path, episodes: list[int], keys: list[str]) -> pd.DataFram
     return df.sort_values(["episode_index", "frame_index"]).reset_index(drop=True)
 
 
-def _first_actions(policy, inputs: dict[str, np.ndarray], rows: np.ndarray) -> np.ndarray:
+def first_actions(policy, inputs: dict[str, np.ndarray], rows: np.ndarray | None = None) -> np.ndarray:
+    """(R, 14): `policy`'s (a `PolicyRunner`) first action at `rows` of `inputs` (key → (N, ...) arrays; all N rows
+    by default), in batches."""
+    rows = np.arange(len(next(iter(inputs.values())))) if rows is None else rows
     return np.concatenate([policy.first_actions({k: v[rows[i:i + _BATCH]] for k, v in inputs.items()})
                            for i in range(0, len(rows), _BATCH)])
+
+
+def heldout_proposals(folds: list, inputs: dict[str, np.ndarray], episodes: np.ndarray) -> np.ndarray:
+    """(N, 14): at each row of `inputs`, the first action of the fold policy (`folds[k]`, a `PolicyRunner`) that did
+    not train on the row's episode (`episodes`, (N,), `fold_of`)."""
+    fold = fold_of(episodes, len(folds))
+    out = np.empty((len(fold), schema.ACTION_DIM), np.float64)
+    for k, fold_policy in enumerate(folds):
+        rows = np.flatnonzero(fold == k)
+        if len(rows):
+            out[rows] = first_actions(fold_policy, inputs, rows)
+    return out
 
 
 def load_frame_set(root: Path, episodes: list[int], policy, doubt=None, folds=None) -> FrameSet:
@@ -139,15 +154,8 @@ def load_frame_set(root: Path, episodes: list[int], policy, doubt=None, folds=No
     n = len(df)
     nan = np.full((n, schema.ACTION_DIM), np.nan, np.float32)
     inputs = {k: _stack(df[k]) for k in policy.input_keys}
-    proposal = _first_actions(policy, inputs, np.arange(n))
-    heldout = None
-    if folds:
-        heldout = np.empty_like(proposal)
-        fold = fold_of(ep, len(folds))
-        for k, fold_policy in enumerate(folds):
-            rows = np.flatnonzero(fold == k)
-            if len(rows):
-                heldout[rows] = _first_actions(fold_policy, inputs, rows)
+    proposal = first_actions(policy, inputs)
+    heldout = heldout_proposals(folds, inputs, ep) if folds else None
     doubts = None
     if doubt is not None:
         doubt.reset(0)
