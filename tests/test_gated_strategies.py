@@ -84,6 +84,22 @@ def test_a_takeover_lasts_min_takeover_steps_then_the_gate_decides_again(unsafe_
             assert s.episode_stats()["switches_to_expert"] == 2
 
 
+def test_release_window_hands_back_only_after_the_learner_agreed_that_many_steps_in_a_row(unsafe_where_x0_positive):
+    """One unsafe state, then safe ones where the learner's action is far (0.9), near (0.1), far, near, near, near
+    from the label (the gate's discrepancy threshold is 0.5): SafeDAgger alone hands back at the first safe step;
+    with `release_window=2` the far step resets the count and the hand-back comes at the second near step in a row."""
+    gate = _bundle("safe_dagger", {"tau": 0.5}, {"classifier": unsafe_where_x0_positive})
+    features = [2.0, -2.0, -2.0, -2.0, -2.0, -2.0, -2.0]
+    actions = [A, _near(0.9), _near(0.1), _near(0.9), _near(0.1), _near(0.1), _near(0.1)]
+    for window, expected in [(0, "EPPPPPP"), (2, "EEEEEPP")]:
+        s = make_strategy(SafeDAggerConfig(release_window=window), 1, gate)
+        s.reset(np.random.default_rng(0))
+        got = "".join("E" if s.decide(a, A, _signals(x)).source == ControlSource.EXPERT else "P"
+                      for a, x in zip(actions, features, strict=True))
+        assert got == expected
+        assert s.episode_stats()["switches_to_expert"] == 1 and s.episode_stats()["switches_back"] == 1
+
+
 def test_lazy_dagger_hysteresis_holds_between_tau_auto_and_tau_sup(unsafe_where_x0_positive):
     gate = _bundle("lazy_dagger", {"tau_sup": 0.4, "tau_auto": 0.1}, {"classifier": unsafe_where_x0_positive})
     s = make_strategy(LazyDAggerConfig(noise_std=0.05), 1, gate)
@@ -150,6 +166,7 @@ def test_thrifty_dagger_refits_its_thresholds_after_every_episode():
     (lambda: LazyDAggerConfig(noise_std=-0.1), "strategy.noise_std=-0.1"),
     (lambda: SafeDAggerConfig(unsafe_fraction=0.0), "strategy.unsafe_fraction=0.0"),
     (lambda: LazyDAggerConfig(min_takeover_steps=-1), "strategy.min_takeover_steps=-1"),
+    (lambda: SafeDAggerConfig(release_window=-2), "strategy.release_window=-2"),
 ])
 def test_bad_parameters_are_refused_naming_the_field(config, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):

@@ -60,7 +60,7 @@ class EnsembleDAggerConfig(GatedConfig):
 
 @register_strategy(EnsembleDAggerConfig)
 class EnsembleDAggerStrategy(GatedStrategy):
-    def decide(self, policy_action, expert_action, signals=None):
+    def gate_decision(self, policy_action, expert_action, signals):
         doubt = signals.doubt
         far = action_discrepancy(self.learner_action(policy_action, signals), expert_action) > self.thresholds["tau"]
         if doubt > self.thresholds["chi"] or far:

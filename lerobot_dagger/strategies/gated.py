@@ -14,6 +14,11 @@ A takeover lasts at least `min_takeover_steps` steps whatever the gate says mean
 papers' rules: SafeDAgger hands back at the first safe step, LazyDAgger once the learner agrees): a takeover cut
 after a step or two labels the state where the learner went wrong but not the recovery after it (at a premature
 grasp, the expert's "stay open" without its closing a few steps later), which is what a chunking policy needs.
+With `release_window` W > 0 the gate may hand back only after the learner's own action has stayed within the
+gate's discrepancy threshold (`thresholds["discrepancy"]`) of the expert's for W consecutive steps of the takeover
+(HG-DAgger's release, Kelly et al. 2019: the operator lets go once it has seen the learner agree for a moment). A
+chunking policy's first action can agree while the rest of its chunk would repeat the error (re-close a gripper
+the expert just opened); a window as long as the executed chunk makes the agreement hold over what it would run.
 
 Frames under the expert because the gate fired are interventions (`intervention=True`, `segment=RECOVERY`) and
 labels; the learner's frames keep its own actions (as `hg_dagger`). `gate_score` holds each strategy's gate
@@ -33,7 +38,7 @@ import numpy as np
 from lerobot_dagger.gating.frames import CrossFitSettings
 from lerobot_dagger.gating.networks import GateNetSettings
 from lerobot_dagger.schema import ControlSource, Segment
-from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, require
+from lerobot_dagger.strategies.base import Decision, Strategy, StrategyConfig, action_discrepancy, require
 
 
 def require_rate(value, name: str) -> None:
@@ -51,6 +56,8 @@ class GatedConfig(StrategyConfig, abc.ABC):
     cross_fit: CrossFitSettings = field(default_factory=CrossFitSettings)
     # Steps the expert keeps control after a takeover before the gate may hand back (0 = the strategy's own rule).
     min_takeover_steps: int = 0
+    # Steps in a row the learner must agree (within thresholds["discrepancy"]) before a hand-back (0 = no such rule).
+    release_window: int = 0
 
     @property
     def needs_signals(self) -> bool:
@@ -59,9 +66,10 @@ class GatedConfig(StrategyConfig, abc.ABC):
     def validate(self) -> None:
         self.gate_net.validate()
         self.cross_fit.validate()
-        m = self.min_takeover_steps
-        require(isinstance(m, int) and not isinstance(m, bool) and m >= 0,
-                f"strategy.min_takeover_steps={m!r} is invalid; expected an integer >= 0 (steps)")
+        for name in ("min_takeover_steps", "release_window"):
+            m = getattr(self, name)
+            require(isinstance(m, int) and not isinstance(m, bool) and m >= 0,
+                    f"strategy.{name}={m!r} is invalid; expected an integer >= 0 (steps)")
         if self.doubt_settings is not None:
             self.doubt_settings.validate()
 
@@ -71,7 +79,8 @@ class GatedConfig(StrategyConfig, abc.ABC):
 
 
 class GatedStrategy(Strategy):
-    """Runtime base: counts gated steps and switches; subclasses call `expert()` / `learner()` for decisions."""
+    """Runtime base: counts gated steps and switches, holds takeovers (`min_takeover_steps`, `release_window`);
+    subclasses implement `gate_decision` and call `expert()` / `learner()` there."""
 
     def __init__(self, config: GatedConfig, round_index: int, gate=None):
         super().__init__(config, round_index, gate)
@@ -84,7 +93,19 @@ class GatedStrategy(Strategy):
         self.rng = rng
         self.expert_in_control = False
         self.takeover_steps = 0
+        self.agreeing_steps = 0
         self.stats = {"steps": 0, "steps_gated": 0, "switches_to_expert": 0, "switches_back": 0}
+
+    def decide(self, policy_action, expert_action, signals=None):
+        """Count the takeover's agreeing steps (for `release_window`), then the strategy's own `gate_decision`."""
+        if self.expert_in_control:
+            gap = action_discrepancy(self.learner_action(policy_action, signals), expert_action)
+            self.agreeing_steps = self.agreeing_steps + 1 if gap <= self.thresholds["discrepancy"] else 0
+        return self.gate_decision(policy_action, expert_action, signals)
+
+    @abc.abstractmethod
+    def gate_decision(self, policy_action, expert_action, signals) -> Decision:
+        """The strategy's rule for this step: `self.expert(score)` or `self.learner(score)`."""
 
     def learner_action(self, policy_action, signals) -> np.ndarray:
         """The learner's action to compare with the expert's: its proposal while it acts, else the fresh one."""
@@ -99,6 +120,7 @@ class GatedStrategy(Strategy):
         if not self.expert_in_control:
             self.stats["switches_to_expert"] += 1
             self.takeover_steps = 0
+            self.agreeing_steps = 0
             if reason is not None:
                 self.stats[f"switches_to_{reason}"] = self.stats.get(f"switches_to_{reason}", 0) + 1
         self.expert_in_control = True
@@ -107,8 +129,11 @@ class GatedStrategy(Strategy):
                         segment=Segment.RECOVERY)
 
     def learner(self, score: float) -> Decision:
-        """The learner acts, unless the current takeover is younger than `min_takeover_steps` (the expert holds)."""
-        if self.expert_in_control and self.takeover_steps < self.config.min_takeover_steps:
+        """The learner acts, unless the current takeover is younger than `min_takeover_steps` or the learner has
+        agreed for fewer than `release_window` steps in a row: then the expert holds."""
+        held = (self.takeover_steps < self.config.min_takeover_steps
+                or self.agreeing_steps < self.config.release_window)
+        if self.expert_in_control and held:
             return self.expert(score)
         self.stats["steps"] += 1
         if self.expert_in_control:

@@ -69,7 +69,7 @@ class LazyDAggerConfig(GatedConfig):
 
 @register_strategy(LazyDAggerConfig)
 class LazyDAggerStrategy(GatedStrategy):
-    def decide(self, policy_action, expert_action, signals=None):
+    def gate_decision(self, policy_action, expert_action, signals):
         p = classifier_score(self.gate, signals.features)
         if self.expert_in_control:
             gap = action_discrepancy(self.learner_action(policy_action, signals), expert_action)

@@ -42,6 +42,6 @@ class SafeDAggerConfig(GatedConfig):
 
 @register_strategy(SafeDAggerConfig)
 class SafeDAggerStrategy(GatedStrategy):
-    def decide(self, policy_action, expert_action, signals=None):
+    def gate_decision(self, policy_action, expert_action, signals):
         p = classifier_score(self.gate, signals.features)
         return self.expert(p) if p > self.config.decision else self.learner(p)

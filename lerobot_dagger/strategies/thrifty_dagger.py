@@ -83,7 +83,7 @@ class ThriftyDAggerStrategy(GatedStrategy):
         self.stats |= {"switches_to_novelty": 0, "switches_to_risk": 0, "delta": self.thresholds["delta"],
                        "beta_risk": self.thresholds["beta_risk"]}
 
-    def decide(self, policy_action, expert_action, signals=None):
+    def gate_decision(self, policy_action, expert_action, signals):
         novelty = signals.doubt
         action = np.asarray(self.learner_action(policy_action, signals), np.float64)
         q = predict(self.gate.nets["q"], signals.features[None], action.astype(np.float32)[None])[0]
