@@ -19,7 +19,10 @@ What it does, for round R of `--run` (a `lerobot-dagger run` output folder):
      above each threshold, each action group's share of the squared distance on the learner's own frames above
      `thresholds["discrepancy"]` (which part of the action it gets wrong there), per gripper the share of labels
      that command it closed (opening < 0.5) among the training labels and among round R's new labels, and the
-     round's takeovers (count, median length).
+     round's takeovers (count, median length, how many hold a label commanding a gripper closed);
+  5. per gripper, the learner's errors in round R under its own control (its executed proposal off the expert's
+     label by > 0.5 for 3 steps in a row: a gripper on the wrong side, e.g. a premature close) and how many of them
+     a takeover began within 20 steps of: whether the gate catches what the learner gets wrong.
 
 Usage:
     MUJOCO_GL=egl python benchmarks/supervision_gap.py --run RUN [--round 1]
@@ -56,6 +59,27 @@ def run_lengths(flags: np.ndarray, episodes: np.ndarray) -> list[int]:
     return lengths
 
 
+def gripper_errors(wrong: np.ndarray, learner: np.ndarray, onset: np.ndarray, episodes: np.ndarray, *,
+                   steps: int = 3, within: int = 20) -> tuple[int, int]:
+    """(errors, caught): runs of `steps`+ frames in a row, in one episode, that are `wrong` under the learner's
+    control (`learner`), and those with a takeover `onset` in the same episode within `within` frames of the run's
+    first frame. All (N,) arrays in frame order."""
+    errors = caught = 0
+    start, n = 0, 0
+    for i in range(len(wrong)):
+        if i and episodes[i] != episodes[i - 1]:
+            n = 0
+        if wrong[i] and learner[i]:
+            start, n = (i, 1) if n == 0 else (start, n + 1)
+            if n == steps:
+                errors += 1
+                window = slice(start, min(start + within + 1, len(wrong)))
+                caught += bool((onset[window] & (episodes[window] == episodes[start])).any())
+        else:
+            n = 0
+    return errors, caught
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", type=Path, required=True, help="a lerobot-dagger run folder")
@@ -88,7 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     runner = PolicyRunner(checkpoints[str(args.round - 1)])
     episodes = [int(e) for e in table.loc[table["dagger_round"] <= args.round, "episode_index"]]
     frames = read_frames(args.run / "dataset", episodes, [*runner.input_keys, "expert_action", "action",
-                                                           "dagger_round", "control_source", "expert_labeled"])
+                                                           "policy_action", "dagger_round", "control_source",
+                                                           "expert_labeled"])
 
     obs = {k: np.stack(frames[k].to_numpy()).astype(np.float32) for k in runner.input_keys}
     fresh = first_actions(runner, obs)
@@ -142,11 +167,27 @@ def main(argv: list[str] | None = None) -> int:
     print(f"labels commanding a gripper closed (training / round R's {int(new_labels.sum())} new): "
           + ", ".join(f"{name} {a:.0%} / {b:.0%}" for name, (a, b) in closed.items()))
     this = rnd == args.round
-    takeovers = run_lengths(source[this] == int(ControlSource.EXPERT), frames["episode_index"].to_numpy()[this])
+    ep = frames["episode_index"].to_numpy()[this]
+    under_expert = source[this] == int(ControlSource.EXPERT)
+    takeovers = run_lengths(under_expert, ep)
+    onset = under_expert & ~np.r_[False, under_expert[:-1] & (ep[1:] == ep[:-1])]
+    takeover_id = np.cumsum(onset)  # frames under the expert carry the number of their takeover
+    closing_label = (expert[this][:, GRIPPER_DIMS] < 0.5).any(axis=1)
+    with_close = len(np.unique(takeover_id[under_expert & closing_label]))
+    result["takeovers_with_closing_label"] = with_close
     if takeovers:
         print(f"takeovers: {len(takeovers)} in {int((table['dagger_round'] == args.round).sum())} episodes, "
-              f"median {int(np.median(takeovers))} steps, longest {max(takeovers)}")
+              f"median {int(np.median(takeovers))} steps, longest {max(takeovers)}; {with_close} hold a label "
+              f"commanding a gripper closed")
     result["takeovers"] = takeovers
+    proposal = np.stack(frames["policy_action"].to_numpy()).astype(np.float64)[this]
+    on_learner = source[this] == int(ControlSource.POLICY)
+    result["gripper_errors"] = {}
+    for g in GRIPPER_DIMS:
+        errors, caught = gripper_errors(np.abs(proposal[:, g] - expert[this][:, g]) > 0.5, on_learner, onset, ep)
+        result["gripper_errors"][MOTOR_NAMES[g]] = {"errors": errors, "caught": caught}
+        print(f"{MOTOR_NAMES[g]} errors under the learner (> 0.5 off the label for 3 steps): {errors}, "
+              f"a takeover within 20 steps of {caught}")
     if args.out:
         args.out.write_text(json.dumps(result, indent=1))
     return 0

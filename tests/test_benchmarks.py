@@ -258,6 +258,19 @@ def test_generalization_gap_re_makes_the_training_demos_and_refuses_other_expert
         gap.main([*args[:2], "--checkpoint", str(tmp_path / "none"), *args[4:]])
 
 
+def test_gripper_errors_count_runs_under_the_learner_and_the_takeovers_that_follow_them():
+    """Episode 0: a 3-step error run (a takeover starts 4 frames later: caught), a 2-step one cut by an expert frame
+    (not an error); episode 1: a 5-step run (no takeover in its episode: not caught), which does not join episode
+    0's last wrong frame."""
+    gap = _script("supervision_gap")
+    wrong = np.array([0, 1, 1, 1, 0, 0, 1, 1, 0, 1, 1, 1, 1, 1, 1], bool)
+    learner = np.array([1, 1, 1, 1, 1, 0, 1, 1, 0, 1, 1, 1, 1, 1, 1], bool)
+    onset = ~learner & np.r_[True, learner[:-1]]
+    episodes = np.array([0] * 10 + [1] * 5)
+    assert gap.gripper_errors(wrong, learner, onset, episodes) == (2, 1)
+    assert gap.gripper_errors(wrong, learner, onset, episodes, within=3) == (2, 0)
+
+
 def test_supervision_gap_reads_a_gated_round_against_its_thresholds(tmp_path, capsys):
     """Every round-1 frame is counted once, under the expert or the learner; the thresholds printed are the ones
     recorded with the round's episodes; the takeovers add up to the expert's frames; with a cross-fitted gate the
@@ -285,6 +298,8 @@ def test_supervision_gap_reads_a_gated_round_against_its_thresholds(tmp_path, ca
     assert counted == len(round1)
     expert = int((round1.control_source.to_numpy().reshape(-1) == int(ControlSource.EXPERT)).sum())
     assert sum(result["takeovers"]) == expert
+    assert 0 <= result["takeovers_with_closing_label"] <= len(result["takeovers"])
+    assert all(0 <= v["caught"] <= v["errors"] for v in result["gripper_errors"].values())
     assert result["sets"]["training frames (rounds < R, labelled)"]["frames"] == int((frames.dagger_round == 0).sum())
     fit = GateBundle.load(read_progress(out)["gates"]["0"]).metrics
     heldout = result["sets"]["training frames, held-out (2 folds)"]
