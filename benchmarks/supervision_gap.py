@@ -18,7 +18,8 @@ What it does, for round R of `--run` (a `lerobot-dagger run` output folder):
      was in control and where the learner was, the share of the training frames and of the learner's own frames
      above each threshold, each action group's share of the squared distance on the learner's own frames above
      `thresholds["discrepancy"]` (which part of the action it gets wrong there), per gripper the share of labels
-     that command it closed (opening < 0.5) among the training labels and among round R's new labels, and the
+     that command it closed (opening < 0.5) among the training labels and among round R's new labels, the share
+     that open a gripper the state has closed (`CLOSED_STATE`: re-opening for another grasp, or dropping), and the
      round's takeovers (count, median length, how many hold a label commanding a gripper closed);
   5. per gripper, the learner's errors in round R under its own control (its executed proposal off the expert's
      label by > 0.5 for 3 steps in a row: a gripper on the wrong side, e.g. a premature close) and how many of them
@@ -57,6 +58,10 @@ def run_lengths(flags: np.ndarray, episodes: np.ndarray) -> list[int]:
     if n:
         lengths.append(n)
     return lengths
+
+
+# A gripper's observed opening below this is closed (on the cube it stays at 0.6-0.7, open it is 0.9-0.98).
+CLOSED_STATE = 0.75
 
 
 def gripper_errors(wrong: np.ndarray, learner: np.ndarray, onset: np.ndarray, episodes: np.ndarray, *,
@@ -166,6 +171,13 @@ def main(argv: list[str] | None = None) -> int:
     result["closed_label_share"] = closed
     print(f"labels commanding a gripper closed (training / round R's {int(new_labels.sum())} new): "
           + ", ".join(f"{name} {a:.0%} / {b:.0%}" for name, (a, b) in closed.items()))
+    if "observation.state" in frames:  # the state's gripper openings sit at the action's gripper dims
+        state = np.stack(frames["observation.state"].to_numpy()).astype(np.float64)
+        reopen = {MOTOR_NAMES[g]: [float(np.mean((state[m, g] < CLOSED_STATE) & (expert[m, g] > 0.5)))
+                                   if m.any() else float("nan") for m in (train, new_labels)] for g in GRIPPER_DIMS}
+        result["reopen_label_share"] = reopen
+        print(f"labels opening a gripper the state has closed (observed opening < {CLOSED_STATE}; training / round "
+              f"R's new): " + ", ".join(f"{name} {a:.1%} / {b:.1%}" for name, (a, b) in reopen.items()))
     this = rnd == args.round
     ep = frames["episode_index"].to_numpy()[this]
     under_expert = source[this] == int(ControlSource.EXPERT)

@@ -299,6 +299,7 @@ def test_supervision_gap_reads_a_gated_round_against_its_thresholds(tmp_path, ca
     expert = int((round1.control_source.to_numpy().reshape(-1) == int(ControlSource.EXPERT)).sum())
     assert sum(result["takeovers"]) == expert
     assert 0 <= result["takeovers_with_closing_label"] <= len(result["takeovers"])
+    assert all(0 <= v <= 1 for pair in result["reopen_label_share"].values() for v in pair if v == v)
     assert all(0 <= v["caught"] <= v["errors"] for v in result["gripper_errors"].values())
     assert result["sets"]["training frames (rounds < R, labelled)"]["frames"] == int((frames.dagger_round == 0).sum())
     fit = GateBundle.load(read_progress(out)["gates"]["0"]).metrics
