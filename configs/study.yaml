@@ -1,6 +1,6 @@
 # The data-efficiency study (benchmarks/study.py): every (task, arm, seed) is one job of `lerobot-dagger run`
 # from the task's CPU preset, in the low-data regime (10 demos, then 4 rounds of 10 episodes), every checkpoint
-# re-evaluated on the same 200 held-out seeds. 2 tasks x 11 arms x 3 seeds = 66 jobs.
+# re-evaluated on the same 200 held-out seeds. 2 tasks x 12 arms x 3 seeds = 72 jobs.
 output_dir: outputs/study
 tasks:
   transfer_cube: configs/transfer_cube_cpu.yaml
@@ -15,6 +15,8 @@ arms:
   - {name: ensemble_dagger, strategy: ensemble_dagger}
   - {name: safe_dagger, strategy: safe_dagger}
   - {name: lazy_dagger, strategy: lazy_dagger}
+  # LazyDAgger's classifier, fit out of sample, with HG-DAgger's release (README: "Which gates catch the learner's errors")
+  - {name: lazy_dagger_release, strategy: "lazy_dagger:cross_fit.folds=2,min_takeover_steps=10,tau_auto=0.1,release_window=5"}
   - {name: thrifty_dagger, strategy: thrifty_dagger}
   - {name: lazy_dagger_query, strategy: "lazy_dagger_query:fraction=0.2"}
   - {name: stagger, strategy: stagger}
