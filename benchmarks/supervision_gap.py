@@ -43,21 +43,16 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 
 
-def run_lengths(flags: np.ndarray, episodes: np.ndarray) -> list[int]:
-    """Lengths of the runs of True in `flags` (frame order), never spanning two episodes."""
-    lengths, n = [], 0
-    for i, f in enumerate(flags):
-        if i and episodes[i] != episodes[i - 1] and n:
-            lengths.append(n)
-            n = 0
-        if f:
-            n += 1
-        elif n:
-            lengths.append(n)
-            n = 0
-    if n:
-        lengths.append(n)
-    return lengths
+def runs(flags: np.ndarray, episodes: np.ndarray) -> list[tuple[int, int]]:
+    """(start, length) of each run of True in `flags` ((N,) bool, frame order), never spanning two episodes
+    (`episodes`, (N,))."""
+    f = np.asarray(flags, bool)
+    if not f.size:
+        return []
+    new_episode = np.r_[True, episodes[1:] != episodes[:-1]]
+    starts = np.flatnonzero(f & (new_episode | ~np.r_[False, f[:-1]]))
+    ends = np.flatnonzero(f & np.r_[~f[1:] | new_episode[1:], True]) + 1
+    return list(zip(starts.tolist(), (ends - starts).tolist(), strict=True))
 
 
 # A gripper's observed opening below this is closed (on the cube it stays at 0.6-0.7, open it is 0.9-0.98).
@@ -69,19 +64,13 @@ def gripper_errors(wrong: np.ndarray, learner: np.ndarray, onset: np.ndarray, ep
     """(errors, caught): runs of `steps`+ frames in a row, in one episode, that are `wrong` under the learner's
     control (`learner`), and those with a takeover `onset` in the same episode within `within` frames of the run's
     first frame. All (N,) arrays in frame order."""
+    onsets = np.flatnonzero(onset)
     errors = caught = 0
-    start, n = 0, 0
-    for i in range(len(wrong)):
-        if i and episodes[i] != episodes[i - 1]:
-            n = 0
-        if wrong[i] and learner[i]:
-            start, n = (i, 1) if n == 0 else (start, n + 1)
-            if n == steps:
-                errors += 1
-                window = slice(start, min(start + within + 1, len(wrong)))
-                caught += bool((onset[window] & (episodes[window] == episodes[start])).any())
-        else:
-            n = 0
+    for start, n in runs(wrong & learner, episodes):
+        if n >= steps:
+            errors += 1
+            near = onsets[(onsets >= start) & (onsets <= start + within)]
+            caught += bool((episodes[near] == episodes[start]).any())
     return errors, caught
 
 
@@ -181,11 +170,12 @@ def main(argv: list[str] | None = None) -> int:
     this = rnd == args.round
     ep = frames["episode_index"].to_numpy()[this]
     under_expert = source[this] == int(ControlSource.EXPERT)
-    takeovers = run_lengths(under_expert, ep)
-    onset = under_expert & ~np.r_[False, under_expert[:-1] & (ep[1:] == ep[:-1])]
-    takeover_id = np.cumsum(onset)  # frames under the expert carry the number of their takeover
+    expert_runs = runs(under_expert, ep)
+    takeovers = [n for _, n in expert_runs]
+    onset = np.zeros(len(ep), bool)
+    onset[[start for start, _ in expert_runs]] = True
     closing_label = (expert[this][:, GRIPPER_DIMS] < 0.5).any(axis=1)
-    with_close = len(np.unique(takeover_id[under_expert & closing_label]))
+    with_close = sum(bool(closing_label[start:start + n].any()) for start, n in expert_runs)
     result["takeovers_with_closing_label"] = with_close
     if takeovers:
         print(f"takeovers: {len(takeovers)} in {int((table['dagger_round'] == args.round).sum())} episodes, "

@@ -98,7 +98,7 @@ class GatedStrategy(Strategy):
 
     def decide(self, policy_action, expert_action, signals=None):
         """Count the takeover's agreeing steps (for `release_window`), then the strategy's own `gate_decision`."""
-        if self.expert_in_control:
+        if self.expert_in_control and self.config.release_window:
             gap = action_discrepancy(self.learner_action(policy_action, signals), expert_action)
             self.agreeing_steps = self.agreeing_steps + 1 if gap <= self.thresholds["discrepancy"] else 0
         return self.gate_decision(policy_action, expert_action, signals)
