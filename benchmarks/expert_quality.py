@@ -20,8 +20,9 @@ What it measures, per task (real physics, no rendering, one process):
    be measured on states of its own making).
    A handed-over state counts as unrecoverable, decided from that state alone, when an object is off the table or
    out of both arms' reach (centre outside x ∈ [-0.3, 0.3], y ∈ [0.25, 0.75], or below the table top), or still
-   flying or falling there (faster than FLIGHT_SPEED) and comes to rest out of reach (physics run on from a copy of
-   the state with the arms holding their last command), the perturbation made the physics unstable, or it drove the
+   flying, falling or sliding there (faster than FLIGHT_SPEED) and comes to rest out of reach (physics run on from a
+   copy of the state with the arms holding their last command, until every object is slower than FLIGHT_SPEED or
+   for SETTLE_STEPS at most), the perturbation made the physics unstable, or it drove the
    physics into a state no rigid robot can be in: an arm link sunk more than half-way (TABLE_SINK m) into the 3 cm
    table slab (MuJoCo's soft contacts let full-force position targets push wrists and fingers into and through the
    slab; past its middle the contact pushes the link on through rather than back out, and an arm hooked through the
@@ -57,11 +58,13 @@ RANDOM_TARGET_PERIOD = 25
 #: violation, beyond which a handed-over state is physically impossible (see the module docstring).
 TABLE_SINK = 0.015
 SLIDE_VIOLATION = 0.01
-#: An object faster than FLIGHT_SPEED (m/s) at hand-over is still flying or falling (thrown by the perturbation):
-#: whether it is in reach is decided where it comes to rest, SETTLE_STEPS control steps later with the arms
-#: holding their last command (a copy of the physics; the episode itself is not touched).
+#: An object faster than FLIGHT_SPEED (m/s) at hand-over is still flying, falling or sliding (thrown by the
+#: perturbation): whether it is in reach is decided where it comes to rest, run on in SETTLE_CHUNK control steps
+#: with the arms holding their last command until every object is slower than FLIGHT_SPEED, for SETTLE_STEPS at most
+#: (a copy of the physics; the episode itself is not touched). A socket tumbling along the table slides for 2 s.
 FLIGHT_SPEED = 0.1
-SETTLE_STEPS = 50
+SETTLE_CHUNK = 10
+SETTLE_STEPS = 250
 
 
 def start_action() -> np.ndarray:
@@ -103,13 +106,18 @@ def settled_qpos(env, n_objects: int) -> np.ndarray | None:
     """qpos where thrown objects come to rest (see FLIGHT_SPEED), from a copy of the physics; None when none of the
     `n_objects` objects is faster than FLIGHT_SPEED."""
     u = env.unwrapped
-    # Each object's free joint: 3 linear then 3 angular dofs, after the 16 arm dofs.
-    speeds = [np.linalg.norm(u.data.qvel[16 + 6 * i : 19 + 6 * i]) for i in range(n_objects)]
-    if max(speeds) <= FLIGHT_SPEED:
+
+    def fastest(data) -> float:  # each object's free joint: 3 linear then 3 angular dofs, after the 16 arm dofs
+        return max(np.linalg.norm(data.qvel[16 + 6 * i : 19 + 6 * i]) for i in range(n_objects))
+
+    if fastest(u.data) <= FLIGHT_SPEED:
         return None
     data = mujoco.MjData(u.model)
     mujoco.mj_copyData(data, u.model, u.data)
-    mujoco.mj_step(u.model, data, SETTLE_STEPS * u.n_substeps)
+    for _ in range(SETTLE_STEPS // SETTLE_CHUNK):
+        mujoco.mj_step(u.model, data, SETTLE_CHUNK * u.n_substeps)
+        if fastest(data) <= FLIGHT_SPEED:
+            break
     return data.qpos.copy()
 
 

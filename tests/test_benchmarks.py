@@ -8,12 +8,14 @@ import json
 import sys
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 from fixtures import data_frames, tiny_gated_strategy, tiny_run_config
 
 from lerobot_dagger.config import SceneSettings, TrainSettings
-from lerobot_dagger.envs import make_env, make_expert
+from lerobot_dagger.envs import TASKS, make_env, make_expert
+from lerobot_dagger.envs.aloha.experts import InsertionExpert
 from lerobot_dagger.loop import run, save_config
 from lerobot_dagger.policies.residual.base_checkpoint import file_hashes
 from lerobot_dagger.provenance import read_episode_table
@@ -81,7 +83,7 @@ def test_residual_benchmark_arms_share_the_data_rows_and_plot(tmp_path, capsys):
 
 def test_expert_quality_counts_an_object_thrown_out_of_reach_as_unrecoverable():
     """Early noise on insertion seed 17 flings the socket: at hand-over it is above the table and within reach,
-    flying at ~0.9 m/s towards the far edge, where it lands off the table whatever the arms do. The benchmark
+    flying at ~0.9 m/s towards the left edge, where it comes to rest out of reach whatever the arms do. The benchmark
     decides that from a copy of the physics and leaves the episode's own state untouched. The perturbing
     policy's expert is the plain one, whatever options the expert under test has."""
     quality = _script("expert_quality")
@@ -91,11 +93,33 @@ def test_expert_quality_counts_an_object_thrown_out_of_reach_as_unrecoverable():
     assert quality.perturb(env, perturber, 17, "early_noise") == ("thrown", 87)
     u = env.unwrapped
     assert quality.objects_reachable(u.data.qpos, 2) and u.get_state().step == 87  # in reach at hand-over
-    for _ in range(quality.SETTLE_STEPS):  # with the expert acting, it is off the table a second later
+    for _ in range(150):  # with the expert acting, it comes to rest out of reach (x -0.34) within 3 s
         env.step(expert.act(u.get_state()))
     assert not quality.objects_reachable(u.data.qpos, 2)
     env.reset(seed=68)  # a socket knocked aside but at rest: recoverable
     assert quality.perturb(env, perturber, 68, "early_noise") == ("ok", 74)
+    env.close()
+
+
+def test_expert_quality_lets_a_tumbling_object_come_to_rest_before_judging_its_reach():
+    """Insertion seed 168's early noise, from the expert before its far-reach HOME rule, leaves the socket tumbling
+    along the table at 0.27 m/s: a second later it is still on the table and moving, two seconds later off its front
+    edge. The benchmark runs the copy of the physics on until it rests, so the state counts as thrown."""
+    quality = _script("expert_quality")
+
+    class StraightReach(InsertionExpert):
+        def _far_reach(self, arm, plan, tool_pos):
+            return False
+
+    env = make_env("insertion")
+    env.reset(seed=168)
+    assert quality.perturb(env, StraightReach(TASKS["insertion"]), 168, "early_noise") == ("thrown", 69)
+    u = env.unwrapped
+    assert quality.objects_reachable(u.data.qpos, 2)
+    data = mujoco.MjData(u.model)
+    mujoco.mj_copyData(data, u.model, u.data)
+    mujoco.mj_step(u.model, data, 50 * u.n_substeps)
+    assert quality.objects_reachable(data.qpos, 2) and np.linalg.norm(data.qvel[22:25]) > quality.FLIGHT_SPEED
     env.close()
 
 

@@ -48,6 +48,11 @@ HOME_IK_MARGIN = 0.1
 #: shoulder and wrist at their bounds, creeping at millimetres per step).
 HOME_PINNED = 0.02
 HOME_FAR = 0.1
+#: An arm in REACH whose tool is more than HOME_REACH_GAIN m further from its target than the start pose's tool
+#: point is, with its joints more than HOME_DONE from the start pose, also goes HOME: from the far, raised postures
+#: a bad policy leaves, the IK's capped Cartesian steps cover 2-3 mm per step (250-330 steps for 0.6-0.75 m),
+#: HOME's joint steps reach the start pose in ~15, and the demos' REACHes start there (at most 0.26 m away).
+HOME_REACH_GAIN = 0.05
 #: Joint-space step (rad per 50 Hz step) back to the start pose: HOME_STEP, or for joints whose friction
 #: outweighs their position gain more (the wrist joints: frictionloss / kp = 0.6-3 rad) that ratio, up to
 #: HOME_STEP_MAX (a 0.15 rad command error leaves a wrist angle jammed at its bound).
@@ -208,6 +213,10 @@ class Expert:
         # Friction dead band (rad) of each arm joint, frictionloss / kp: a position error below it moves nothing.
         self._dead_band = {arm: self.model.dof_frictionloss[self._arm_dof[arm]] / self._kp[arm] for arm in ARMS}
         self._home_step = np.clip(self._dead_band["left"], HOME_STEP, HOME_STEP_MAX)
+        start = mujoco.MjData(self.model)
+        start.qpos[: len(START_ARM_POSE)] = START_ARM_POSE
+        mujoco.mj_kinematics(self.model, start)
+        self._start_tool = {arm: self.ik.tool_pose(start, arm)[0] for arm in ARMS}
         self._finger_geoms = {
             arm: tuple(
                 mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"vx300s_{arm}/10_{side}_gripper_finger")
@@ -412,6 +421,15 @@ class Expert:
         lo, hi = self._ik_bounds[:, 0], self._ik_bounds[:, 1]
         return bool(np.any((qa < lo + HOME_PINNED) | (qa > hi - HOME_PINNED)))
 
+    def _far_reach(self, arm: str, plan: Plan, tool_pos: np.ndarray) -> bool:
+        """Whether `arm`, more than HOME_DONE from the start pose, reaches for a target the start pose's tool point
+        is more than HOME_REACH_GAIN m nearer to (see HOME_REACH_GAIN)."""
+        if plan.phase != ArmPhase.REACH:
+            return False
+        if norm(plan.pos - tool_pos) - norm(plan.pos - self._start_tool[arm]) < HOME_REACH_GAIN:
+            return False
+        return norm(START_ARM_POSE[ARM_QPOS[arm]] - self.data.qpos[ARM_QPOS[arm]]) > HOME_DONE
+
     def _plans(self, r: dict) -> dict[str, Plan]:
         """The task's plans, with HOME overriding an arm whose joints are far out of the task's postures."""
         plans = self._plan(r)
@@ -421,7 +439,8 @@ class Expert:
                 # Fingers on the table on the way somewhere else (e.g. left there by a bad policy): the IK's
                 # first-order step can press them on; lift straight up first.
                 plans[arm] = Plan(plan.phase, tool["pos"] + np.array([0.0, 0.0, 0.03]), tool["rot"], plan.gripper)
-            if self._needs_home(arm) or self._ik_stalled(arm, tool["pos"], plans[arm].pos):
+            if (self._needs_home(arm) or self._ik_stalled(arm, tool["pos"], plans[arm].pos)
+                    or self._far_reach(arm, plans[arm], tool["pos"])):
                 qa = self.data.qpos[ARM_QPOS[arm]]
                 way = START_ARM_POSE[ARM_QPOS[arm]] - qa
                 # Each joint steps by up to its HOME step: a full step per joint (rather than one straight
