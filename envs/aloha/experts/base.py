@@ -52,7 +52,7 @@ HOME_FAR = 0.1
 #: point is, with its joints more than HOME_DONE from the start pose, also goes HOME: from the far, raised postures
 #: a bad policy leaves, the IK's capped Cartesian steps cover 2-3 mm per step (250-330 steps for 0.6-0.75 m),
 #: HOME's joint steps reach the start pose in ~15, and the demos' REACHes start there (at most 0.26 m away).
-HOME_REACH_GAIN = 0.05
+HOME_REACH_GAIN = 0.2
 #: Joint-space step (rad per 50 Hz step) back to the start pose: HOME_STEP, or for joints whose friction
 #: outweighs their position gain more (the wrist joints: frictionloss / kp = 0.6-3 rad) that ratio, up to
 #: HOME_STEP_MAX (a 0.15 rad command error leaves a wrist angle jammed at its bound).
