@@ -108,8 +108,8 @@ class ArmPhase(enum.IntEnum):
     RELEASE: opens the gripper (transfer: right arm once the left arm holds the cube).
     RETREAT: moves the open gripper away from the object.
     HOME: the arm is far from any posture the task needs (waist turned away, a joint at its limit, wound-up
-        rolls; e.g. after random joint targets) where differential IK would stall: it moves back towards the
-        start pose in joint space, then the task phases take over again.
+        rolls, e.g. after random joint targets; or raised far off its reach target) where differential IK would
+        stall or creep: it moves back towards the start pose in joint space, then the task phases take over again.
     """
 
     IDLE = 0
