@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -33,6 +34,11 @@ def demo_rounds(demos: list[int]) -> list[tuple[int, int]]:
     """(round, episodes in it) of the nested demo groups: round k holds demos[k] - demos[k-1] new episodes."""
     sizes = sorted(set(demos))
     return [(k, n - (sizes[k - 1] if k else 0)) for k, n in enumerate(sizes)]
+
+
+def read_rows(results: Path) -> list[dict]:
+    """The result rows written so far (by this process or another sharing --out)."""
+    return [json.loads(line) for line in results.read_text().splitlines()] if results.exists() else []
 
 
 def run_job(cfg, config_path: Path, seed: int, n_demos: int, rounds: list[int], demos_root: Path, out: Path,
@@ -93,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     ap.add_argument("--train", nargs="+", type=int, default=None,
                     help="train only these N of --demos (default all), in this order: two processes with the same "
-                         "--demos and --out split the trainings over one nested demo set")
+                         "--demos and --out split the trainings over one nested demo set (a training another "
+                         "process holds is skipped, a finished one reused)")
     args = ap.parse_args(argv)
     if min(args.demos) < 1 or min(args.seeds) < 0 or args.eval_episodes < 1:
         ap.error(f"--demos must be >= 1, --seeds >= 0, --eval-episodes >= 1; got {args.demos}, {args.seeds}, "
@@ -106,12 +113,11 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from lerobot_dagger.collection import collect_round, collection_seed
+    from lerobot_dagger.dataset_lock import DatasetLock, DatasetLockedError
     from lerobot_dagger.loop import load_config
 
     torch.set_num_threads(args.threads)
     results = args.out / "bc_scaling.jsonl"
-    rows = [json.loads(line) for line in results.read_text().splitlines()] if results.exists() else []
-    done = {(r["preset"], r["seed"], r["demos"]) for r in rows}
     groups = demo_rounds(args.demos)
     for config_path in args.configs:
         for seed in args.seeds:
@@ -122,19 +128,23 @@ def main(argv: list[str] | None = None) -> int:
                               round_index=rnd, seeds=[collection_seed(seed, rnd, i) for i in range(n)],
                               checkpoint=None, repo_id=f"local/{work.name}")
             for n_demos in train:
-                k = sizes.index(n_demos)
-                if (config_path.stem, seed, n_demos) in done:
-                    continue
                 out = work / f"train_{n_demos:03d}"
-                if out.exists():  # an unfinished training (killed): start it again
-                    import shutil
-
-                    shutil.rmtree(out)
-                row = run_job(cfg, config_path, seed, n_demos, list(range(k + 1)), work / "demos", out,
-                              args.eval_episodes)
-                rows.append(row)
-                with results.open("a") as f:
-                    f.write(json.dumps(row) + "\n")
+                try:  # one process per training: another process sharing --out may hold this one
+                    lock = DatasetLock(out).acquire()
+                except DatasetLockedError as exc:
+                    print(f"skipped {config_path.stem} seed {seed} demos {n_demos}: {exc}")
+                    continue
+                with lock:
+                    if (config_path.stem, seed, n_demos) in {(r["preset"], r["seed"], r["demos"])
+                                                             for r in read_rows(results)}:
+                        continue
+                    if out.exists():  # an unfinished training (killed): start it again
+                        shutil.rmtree(out)
+                    row = run_job(cfg, config_path, seed, n_demos, list(range(sizes.index(n_demos) + 1)),
+                                  work / "demos", out, args.eval_episodes)
+                    with results.open("a") as f:
+                        f.write(json.dumps(row) + "\n")
+    rows = read_rows(results)
     print(f"BC success vs demos: {args.configs} seeds {args.seeds}, eval on {args.eval_episodes} held-out seeds, "
           f"torch threads {args.threads}, overrides {args.overrides}")
     print(f"{'preset':<20}{'seed':>5}{'demos':>7}{'frames':>8}{'success':>9}{'Wilson 95%':>16}{'train s':>9}")

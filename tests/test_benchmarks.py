@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -43,7 +44,21 @@ def test_bc_scaling_nested_demos_rows_and_plot(tmp_path, capsys):
         bc_scaling.main([*args, "--train", "3"])
     assert not out.exists()
     assert bc_scaling.main([*args, "--train", "2"]) == 0  # one process's share: the larger set only
-    assert bc_scaling.main(args) == 0  # the rest (the 2-demo row is reused)
+    # Another process that holds a training (its folder half-written) keeps it: this one skips it, deletes nothing.
+    held = out / "tiny" / "seed3" / "train_001"
+    (held / "theirs").mkdir(parents=True)
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from lerobot_dagger.dataset_lock import "
+                               "DatasetLock; DatasetLock(sys.argv[1]).acquire(); print('held', flush=True); "
+                               "time.sleep(120)", str(held)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert bc_scaling.main(args) == 0
+    finally:
+        holder.kill()
+        holder.wait()
+    assert (held / "theirs").exists() and len((out / "bc_scaling.jsonl").read_text().splitlines()) == 1
+    assert "skipped tiny seed 3 demos 1" in capsys.readouterr().out
+    assert bc_scaling.main(args) == 0  # the rest (the 2-demo row is reused; the killed holder's folder retrained)
     rows = [json.loads(line) for line in (out / "bc_scaling.jsonl").read_text().splitlines()]
     assert [(r["seed"], r["demos"]) for r in rows] == [(3, 2), (3, 1)]
     rows.sort(key=lambda r: r["demos"])
