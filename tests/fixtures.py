@@ -13,7 +13,17 @@ import pandas as pd
 import torch
 
 from lerobot_dagger import schema
+from lerobot_dagger.envs.aloha.experts import InsertionExpert
 from lerobot_dagger.schema import ControlSource, Segment, dagger_features, observation_features
+
+
+# ----------------------------------------------------------------------------------------------------- experts
+class StraightReachInsertionExpert(InsertionExpert):
+    """The insertion expert before its far-reach HOME rule: a raised arm reaches with the IK's Cartesian steps."""
+
+    def _far_reach(self, arm, plan, tool_pos):
+        return False
+
 
 # ----------------------------------------------------------------------------------- real env frames, datasets
 #: Steps of each `expert_window_frames` episode; the expert is in control for steps 10..19.

@@ -12,11 +12,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
-from fixtures import data_frames, tiny_gated_strategy, tiny_run_config
+from fixtures import StraightReachInsertionExpert, data_frames, tiny_gated_strategy, tiny_run_config
 
 from lerobot_dagger.config import SceneSettings, TrainSettings
 from lerobot_dagger.envs import TASKS, make_env, make_expert
-from lerobot_dagger.envs.aloha.experts import InsertionExpert
 from lerobot_dagger.loop import run, save_config
 from lerobot_dagger.policies.residual.base_checkpoint import file_hashes
 from lerobot_dagger.provenance import read_episode_table
@@ -121,14 +120,10 @@ def test_expert_quality_lets_a_tumbling_object_come_to_rest_before_judging_its_r
     along the table at 0.27 m/s: a second later it is still on the table and moving, two seconds later off its front
     edge. The benchmark runs the copy of the physics on until it rests, so the state counts as thrown."""
     quality = _script("expert_quality")
-
-    class StraightReach(InsertionExpert):
-        def _far_reach(self, arm, plan, tool_pos):
-            return False
-
     env = make_env("insertion")
     env.reset(seed=168)
-    assert quality.perturb(env, StraightReach(TASKS["insertion"]), 168, "early_noise") == ("thrown", 69)
+    straight = StraightReachInsertionExpert(TASKS["insertion"])
+    assert quality.perturb(env, straight, 168, "early_noise") == ("thrown", 69)
     u = env.unwrapped
     assert quality.objects_reachable(u.data.qpos, 2)
     data = mujoco.MjData(u.model)

@@ -10,6 +10,7 @@ import dataclasses
 import mujoco
 import numpy as np
 import pytest
+from fixtures import StraightReachInsertionExpert
 
 from lerobot_dagger.envs import EPISODE_LENGTH, TASKS, make_env, make_expert
 from lerobot_dagger.envs.aloha.experts import ArmPhase, ExpertPhase, InsertionExpert, TransferCubeExpert
@@ -249,22 +250,18 @@ def test_a_far_raised_arm_goes_home_before_it_reaches():
     """An empty-handed arm left raised and far from its object (the right arm of benchmarks/expert_quality.py's
     noisy-expert seed 63, tool 0.74 m up) goes HOME first: the insertion is done in 155 steps; reaching straight
     from there with the IK's capped Cartesian steps (2-3 mm a step from this posture) takes 275."""
-
-    class StraightReach(InsertionExpert):
-        def _far_reach(self, arm, plan, tool_pos):
-            return False
-
     env = make_env("insertion")
     u = env.unwrapped
     steps = {}
-    for cls in (InsertionExpert, StraightReach):
+    for cls in (InsertionExpert, StraightReachInsertionExpert):
         env.reset(seed=0)
         u.data.qpos[8:14] = [0.4, -1.22, 0.01, -0.01, 0.17, 0.22]
         mujoco.mj_forward(u.model, u.data)
         expert = cls(TASKS["insertion"], grasp_hysteresis=True)
         steps[cls] = (expert.phase(u.get_state()).right, _run(env, expert)[:2])
     env.close()
-    (phase, (ok, used)), (straight_phase, (straight_ok, straight_used)) = steps[InsertionExpert], steps[StraightReach]
+    (phase, (ok, used)), (straight_phase, (straight_ok, straight_used)) = (
+        steps[InsertionExpert], steps[StraightReachInsertionExpert])
     assert phase is ArmPhase.HOME and straight_phase is ArmPhase.REACH
     assert ok and used < 200, f"solved={ok} in {used} steps"
     assert not straight_ok or straight_used > used + 80
