@@ -13,16 +13,23 @@ import pandas as pd
 import torch
 
 from lerobot_dagger import schema
+from lerobot_dagger.envs import TASKS
 from lerobot_dagger.envs.aloha.experts import InsertionExpert
 from lerobot_dagger.schema import ControlSource, Segment, dagger_features, observation_features
 
 
 # ----------------------------------------------------------------------------------------------------- experts
-class StraightReachInsertionExpert(InsertionExpert):
-    """The insertion expert before its far-reach HOME rule: a raised arm reaches with the IK's Cartesian steps."""
-
-    def _far_reach(self, arm, plan, tool_pos):
-        return False
+def insertion_expert(*, far_reach: bool = True, waist_push: bool = True, **options) -> InsertionExpert:
+    """The insertion expert (`options` as `InsertionExpert`'s) with its later recovery rules switched off where asked:
+    `far_reach=False`, a raised arm reaches with the IK's Cartesian steps instead of going HOME first;
+    `waist_push=False`, a far waist turn follows the IK's steps inside the friction dead band. Tests whose states
+    were found with an earlier expert perturb with that one, so the states stay the same as the expert improves."""
+    expert = InsertionExpert(TASKS["insertion"], **options)
+    if not far_reach:
+        expert._far_reach = lambda arm, plan, tool_pos: False
+    if not waist_push:
+        expert._waist_push = lambda arm, plan, tool_pos, joints: joints
+    return expert
 
 
 # ----------------------------------------------------------------------------------- real env frames, datasets

@@ -12,10 +12,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
-from fixtures import StraightReachInsertionExpert, data_frames, tiny_gated_strategy, tiny_run_config
+from fixtures import data_frames, insertion_expert, tiny_gated_strategy, tiny_run_config
 
 from lerobot_dagger.config import SceneSettings, TrainSettings
-from lerobot_dagger.envs import TASKS, make_env, make_expert
+from lerobot_dagger.envs import make_env, make_expert
 from lerobot_dagger.loop import run, save_config
 from lerobot_dagger.policies.residual.base_checkpoint import file_hashes
 from lerobot_dagger.provenance import read_episode_table
@@ -99,10 +99,11 @@ def test_expert_quality_counts_an_object_thrown_out_of_reach_as_unrecoverable():
     """Early noise on insertion seed 17 flings the socket: at hand-over it is above the table and within reach,
     flying at ~0.9 m/s towards the left edge, where it comes to rest out of reach whatever the arms do. The benchmark
     decides that from a copy of the physics and leaves the episode's own state untouched. The perturbing
-    policy's expert is the plain one, whatever options the expert under test has."""
+    policy's expert is the plain one (without options, as the benchmark's; here the one before its waist push, with
+    which this state was found)."""
     quality = _script("expert_quality")
     env = make_env("insertion")
-    perturber, expert = make_expert("insertion"), make_expert("insertion", grasp_hysteresis=True)
+    perturber, expert = insertion_expert(waist_push=False), make_expert("insertion", grasp_hysteresis=True)
     env.reset(seed=17)
     assert quality.perturb(env, perturber, 17, "early_noise") == ("thrown", 87)
     u = env.unwrapped
@@ -116,13 +117,13 @@ def test_expert_quality_counts_an_object_thrown_out_of_reach_as_unrecoverable():
 
 
 def test_expert_quality_lets_a_tumbling_object_come_to_rest_before_judging_its_reach():
-    """Insertion seed 168's early noise, from the expert before its far-reach HOME rule, leaves the socket tumbling
-    along the table at 0.27 m/s: a second later it is still on the table and moving, two seconds later off its front
-    edge. The benchmark runs the copy of the physics on until it rests, so the state counts as thrown."""
+    """Insertion seed 168's early noise, from the expert before its far-reach HOME rule and its waist push, leaves the
+    socket tumbling along the table at 0.27 m/s: a second later it is still on the table and moving, two seconds later
+    off its front edge. The benchmark runs the copy of the physics on until it rests, so the state counts as thrown."""
     quality = _script("expert_quality")
     env = make_env("insertion")
     env.reset(seed=168)
-    straight = StraightReachInsertionExpert(TASKS["insertion"])
+    straight = insertion_expert(far_reach=False, waist_push=False)
     assert quality.perturb(env, straight, 168, "early_noise") == ("thrown", 69)
     u = env.unwrapped
     assert quality.objects_reachable(u.data.qpos, 2)

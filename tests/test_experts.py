@@ -10,7 +10,7 @@ import dataclasses
 import mujoco
 import numpy as np
 import pytest
-from fixtures import StraightReachInsertionExpert
+from fixtures import insertion_expert
 
 from lerobot_dagger.envs import EPISODE_LENGTH, TASKS, make_env, make_expert
 from lerobot_dagger.envs.aloha.experts import ArmPhase, ExpertPhase, InsertionExpert, TransferCubeExpert
@@ -253,18 +253,36 @@ def test_a_far_raised_arm_goes_home_before_it_reaches():
     env = make_env("insertion")
     u = env.unwrapped
     steps = {}
-    for cls in (InsertionExpert, StraightReachInsertionExpert):
+    for far_reach in (True, False):
         env.reset(seed=0)
         u.data.qpos[8:14] = [0.4, -1.22, 0.01, -0.01, 0.17, 0.22]
         mujoco.mj_forward(u.model, u.data)
-        expert = cls(TASKS["insertion"], grasp_hysteresis=True)
-        steps[cls] = (expert.phase(u.get_state()).right, _run(env, expert)[:2])
+        expert = insertion_expert(far_reach=far_reach, grasp_hysteresis=True)
+        steps[far_reach] = (expert.phase(u.get_state()).right, _run(env, expert)[:2])
     env.close()
-    (phase, (ok, used)), (straight_phase, (straight_ok, straight_used)) = (
-        steps[InsertionExpert], steps[StraightReachInsertionExpert])
+    (phase, (ok, used)), (straight_phase, (straight_ok, straight_used)) = steps[True], steps[False]
     assert phase is ArmPhase.HOME and straight_phase is ArmPhase.REACH
     assert ok and used < 200, f"solved={ok} in {used} steps"
     assert not straight_ok or straight_used > used + 80
+
+
+def test_a_far_waist_turn_is_pushed_past_its_friction():
+    """The left arm turned 1 rad away from its socket (reset seed 0): the IK's capped steps turn the waist 0.03-0.04
+    rad a step, inside its 0.062 rad friction dead band, and it creeps; pushed one dead band further while it must
+    still turn more than WAIST_TURN, the insertion is done 75 steps sooner (231 against 306)."""
+    env = make_env("insertion")
+    u = env.unwrapped
+    used = {}
+    for push in (True, False):
+        env.reset(seed=0)
+        u.data.qpos[0] = 1.0
+        mujoco.mj_forward(u.model, u.data)
+        expert = insertion_expert(waist_push=push, grasp_hysteresis=True)
+        assert expert.phase(u.get_state()).left is ArmPhase.REACH
+        used[push] = _run(env, expert)[:2]
+    env.close()
+    (ok, steps), (creep_ok, creep_steps) = used[True], used[False]
+    assert ok and (not creep_ok or creep_steps > steps + 50), f"pushed: {ok} in {steps}, creeping: {creep_steps}"
 
 
 def test_a_task_motion_pointing_home_is_not_sent_home():

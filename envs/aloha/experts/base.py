@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import mujoco
 import numpy as np
 
-from lerobot_dagger.envs.aloha.experts.geometry import FLIP_X, limit_pose, norm, rz
+from lerobot_dagger.envs.aloha.experts.geometry import FLIP_X, limit_pose, norm, rz, wrap
 from lerobot_dagger.envs.aloha.ik import BimanualIK, IKSettings
 from lerobot_dagger.envs.aloha.robot import ARM_QPOS, ARMS, START_ARM_POSE, action_limits
 from lerobot_dagger.envs.aloha.scene import load_model
@@ -53,6 +53,11 @@ HOME_FAR = 0.1
 #: a bad policy leaves, the IK's capped Cartesian steps cover 2-3 mm per step (250-330 steps for 0.6-0.75 m),
 #: HOME's joint steps reach the start pose in ~15, and the demos' REACHes start there (at most 0.26 m away).
 HOME_REACH_GAIN = 0.2
+#: An arm in REACH or CARRY whose waist must still turn more than WAIST_TURN rad towards its target (the target's
+#: azimuth about the waist axis against the tool point's) gets its waist command pushed one friction dead band
+#: further that way: the IK's capped Cartesian steps turn the waist 0.02-0.045 rad, inside its 0.062 rad dead band,
+#: so it creeps at ~0.005 rad per step (a 1.3 rad turn: 250 steps). The demos' waists never turn that far.
+WAIST_TURN = 0.5
 #: Joint-space step (rad per 50 Hz step) back to the start pose: HOME_STEP, or for joints whose friction
 #: outweighs their position gain more (the wrist joints: frictionloss / kp = 0.6-3 rad) that ratio, up to
 #: HOME_STEP_MAX (a 0.15 rad command error leaves a wrist angle jammed at its bound).
@@ -217,6 +222,8 @@ class Expert:
         start.qpos[: len(START_ARM_POSE)] = START_ARM_POSE
         mujoco.mj_kinematics(self.model, start)
         self._start_tool = {arm: self.ik.tool_pose(start, arm)[0] for arm in ARMS}
+        # The waist hinge of each arm (its joint id: the arm joints come first, one qpos value each).
+        self._waist_joint = {arm: int(np.flatnonzero(self.model.jnt_qposadr == ARM_QPOS[arm][0])[0]) for arm in ARMS}
         self._finger_geoms = {
             arm: tuple(
                 mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"vx300s_{arm}/10_{side}_gripper_finger")
@@ -354,8 +361,10 @@ class Expert:
             # Gravity feed-forward: a position actuator holds q only if ctrl = q + qfrc_bias / kp.
             bias = self.data.qfrc_bias[self._arm_dof[arm]]
             joints = q[ARM_QPOS[arm]] if plans[arm].joints is None else plans[arm].joints
-            if self.break_friction and plans[arm].joints is None:
-                joints = self._break_friction(arm, joints)
+            if plans[arm].joints is None:
+                joints = self._waist_push(arm, plans[arm], readings[arm]["pos"], joints)
+                if self.break_friction:
+                    joints = self._break_friction(arm, joints)
             action[7 * i : 7 * i + 6] = joints + bias / self._kp[arm]
             action[GRIPPER_DIMS[i]] = plans[arm].gripper
         return action
@@ -369,6 +378,21 @@ class Expert:
         stalled = (np.abs(vel) < STALL_VEL) & (np.abs(step) > STALL_TOL) & (np.abs(step) < dead)
         out = joints.copy()
         out[:3] = np.where(stalled, cur + np.sign(step) * dead, joints[:3])
+        return out
+
+    def _waist_push(self, arm: str, plan: Plan, tool_pos: np.ndarray, joints: np.ndarray) -> np.ndarray:
+        """(6,) joint targets, the waist's pushed one dead band on towards a far target (see WAIST_TURN)."""
+        if plan.phase not in (ArmPhase.REACH, ArmPhase.CARRY):
+            return joints
+        j = self._waist_joint[arm]
+        anchor, axis = self.data.xanchor[j], self.data.xaxis[j]
+        azimuth = lambda p: np.arctan2(p[1] - anchor[1], p[0] - anchor[0])  # noqa: E731
+        turn = wrap(float(azimuth(plan.pos) - azimuth(tool_pos)), 2 * np.pi) * np.sign(axis[2])
+        step = joints[0] - self.data.qpos[ARM_QPOS[arm][0]]
+        if abs(turn) < WAIST_TURN or np.sign(step) != np.sign(turn):
+            return joints
+        out = joints.copy()
+        out[0] += np.sign(turn) * self._dead_band[arm][0]
         return out
 
     def _unwound(self, arm: str, cur_rot: np.ndarray, plan: Plan) -> np.ndarray:
