@@ -9,7 +9,8 @@ reached by its own mistakes. Each call:
 3. computes tool-point targets from the *current* object poses, limits them to a few centimetres from where
    the tools are now, and turns them into joint targets with damped least-squares differential IK (`ik.BimanualIK`);
 4. adds gravity feed-forward (the position actuators have no integral action, so a joint target equal to the
-   wanted pose would sag by qfrc_bias / kp).
+   wanted pose would sag by qfrc_bias / kp), and a friction dead band to the waist of an arm that must still turn
+   it far (`base.WAIST_TURN`: the IK's small steps alone would leave it creeping inside its friction).
 
 So the action is a function of the state only: the same state reached through two histories gets the same
 label, and after a drop, a bad grasp or a detour the expert re-plans from where things are.
