@@ -15,8 +15,9 @@ metrics rows with these successes) and plotted as `<out>/dagger_vs_bc_reeval_<N>
 about ±15 points, 200 about ±7. Finished runs are not repeated (they resume as complete), nor are re-evaluations
 already cached in a run's own `reeval_<N>.jsonl` (`lerobot_dagger.reevaluation`; the shared round 0 is evaluated
 once, in `<out>/round0`, for all the runs forked from it), so `--reeval` can follow a comparison already on disk,
-and strategies run as separate processes (`--strategies bc` etc., same `--out`) can be joined by one more call with
-all of them; such processes wait for the one that makes the shared round 0.
+and strategies run as separate processes (`--strategies bc` etc., same `--out`) join in `<out>/reeval_<N>.jsonl`:
+each process replaces its own runs' rows there and keeps the others' (`merge_rows`); such processes wait for the one
+that makes the shared round 0.
 
 Usage:
     python benchmarks/dagger_vs_bc.py --config_path configs/transfer_cube_cpu.yaml \
@@ -165,9 +166,24 @@ def reevaluate(configs, n: int, path: Path, *, title: str, num_envs: int = 1) ->
     settings = EvalSettings(episodes=n, num_envs=num_envs)
     rows = [row for cfg in configs for row in reevaluate_run(cfg.output_dir, cfg.scene, settings, seed=cfg.seed)]
     print_rows(rows)
-    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    kept = merge_rows(path, rows)
     png = plot_runs([path], path.with_name(f"dagger_vs_bc_reeval_{n}.png"), title=title)
-    print(f"re-evaluation: {path}; plot: {png}")
+    print(f"re-evaluation: {path} ({len(kept)} rows of other runs kept); plot: {png}")
+
+
+def merge_rows(path: Path, rows: list[dict]) -> list[dict]:
+    """Write `rows` to the JSON-lines file `path` in place of the rows of their runs (`run`), keeping the other runs'
+    rows first, under an exclusive `flock` beside `path` (processes of other strategies finish at any time);
+    returns the rows kept."""
+    import fcntl
+
+    runs = {r["run"] for r in rows}
+    with open(path.with_name(f".{path.name}.lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        old = [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+        kept = [r for r in old if r["run"] not in runs]
+        path.write_text("".join(json.dumps(r) + "\n" for r in kept + rows))
+    return kept
 
 
 if __name__ == "__main__":

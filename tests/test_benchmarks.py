@@ -246,6 +246,20 @@ def test_execution_horizon_evaluates_one_checkpoint_under_each_horizon(tmp_path)
         horizon.with_horizon(ckpt, tmp_path / "bad", 6, None)
 
 
+def test_dagger_vs_bc_reevaluations_of_separate_processes_join(tmp_path):
+    # A process re-evaluating its own strategies replaces their rows and keeps the other processes' runs.
+    dagger_vs_bc = _script("dagger_vs_bc")
+    path = tmp_path / "reeval_200.jsonl"
+    row = lambda run, r, success: {"run": run, "round": r, "success_rate": success}  # noqa: E731
+    assert dagger_vs_bc.merge_rows(path, [row("bc", 0, 0.1), row("bc", 1, 0.2)]) == []
+    dagger_vs_bc.merge_rows(path, [row("hg_dagger", 0, 0.1), row("hg_dagger", 1, 0.3)])
+    kept = dagger_vs_bc.merge_rows(path, [row("bc", 0, 0.1), row("bc", 1, 0.25), row("bc", 2, 0.4)])
+    assert [r["run"] for r in kept] == ["hg_dagger", "hg_dagger"]
+    on_disk = [json.loads(line) for line in path.read_text().splitlines()]
+    assert [(r["run"], r["round"], r["success_rate"]) for r in on_disk] == [
+        ("hg_dagger", 0, 0.1), ("hg_dagger", 1, 0.3), ("bc", 0, 0.1), ("bc", 1, 0.25), ("bc", 2, 0.4)]
+
+
 def test_dagger_vs_bc_table_counts_context_switches_per_run(capsys):
     # Two runs of one strategy (other options) side by side: each row's switches are its own run's cumulative count.
     dagger_vs_bc = _script("dagger_vs_bc")
