@@ -16,6 +16,7 @@ import json
 import logging
 import shutil
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -77,7 +78,8 @@ def train_members(strategy: GatedConfig, *, dataset_root: Path, train_dir: Path,
 def train_folds(strategy: GatedConfig, *, dataset_root: Path, train_dir: Path, policy, settings: TrainSettings,
                 rounds: list[int], repo_id: str, seed: int, previous_gate: str | None) -> list[str]:
     """Checkpoints of this round's K fold policies (`strategy.cross_fit.folds`): fold k's trained on the episodes of
-    rounds 0..r outside fold k (`gating.frames.fold_of`), with the round's settings and seed·1000 + 100 + k.
+    rounds 0..r outside fold k (`gating.frames.fold_of`), with the round's settings, `cross_fit.steps_fraction` of
+    its steps, and seed·1000 + 100 + k.
 
     Raises `ConfigError` when a fold holds no episode (fewer episodes than folds)."""
     folds = strategy.cross_fit.folds
@@ -87,8 +89,11 @@ def train_folds(strategy: GatedConfig, *, dataset_root: Path, train_dir: Path, p
         raise ConfigError(f"strategy.cross_fit.folds={folds} is invalid for {len(episodes)} training episodes; "
                           f"expected at most as many folds as episodes")
     previous = _previous(previous_gate, settings, "folds")
+    steps = strategy.cross_fit.fold_steps
+    fold_settings = replace(settings, steps=steps(settings.steps),
+                            round_steps=None if settings.round_steps is None else steps(settings.round_steps))
     return [_train_extra(train_dir / "folds" / f"fold_{k:02d}", previous[k] if len(previous) > k else None,
-                         {int(e): 1.0 for e in episodes[fold != k]}, dataset_root=dataset_root, settings=settings,
+                         {int(e): 1.0 for e in episodes[fold != k]}, dataset_root=dataset_root, settings=fold_settings,
                          seed=seed * 1000 + 100 + k, policy=policy, rounds=rounds, repo_id=repo_id)
             for k in range(folds)]
 

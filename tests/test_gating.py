@@ -118,6 +118,17 @@ def test_bad_cross_fit_folds_are_refused(folds):
         CrossFitSettings(folds=folds).validate()
 
 
+@pytest.mark.parametrize("fraction", [0, -0.5, 1.5, True, "half"])
+def test_bad_cross_fit_steps_fractions_are_refused(fraction):
+    with pytest.raises(ConfigError, match="cross_fit.steps_fraction="):
+        CrossFitSettings(folds=2, steps_fraction=fraction).validate()
+
+
+def test_fold_steps_round_up_and_never_reach_zero():
+    assert [CrossFitSettings(folds=2, steps_fraction=f).fold_steps(1500) for f in (1.0, 0.5, 0.07, 1e-9)] == [
+        1500, 750, 105, 1]
+
+
 def test_an_episode_keeps_its_fold_as_the_aggregate_grows():
     np.testing.assert_array_equal(fold_of([0, 1, 2, 3, 4], 2), [0, 1, 0, 1, 0])
     np.testing.assert_array_equal(fold_of([0, 1, 2], 3), fold_of([0, 1, 2, 3, 4, 5], 3)[:3])

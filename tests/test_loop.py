@@ -316,7 +316,8 @@ def test_a_run_resumed_under_a_gated_strategy_fits_the_missing_gate(tiny_run, tm
 def test_a_cross_fitted_gate_is_fit_on_the_fold_policies_discrepancies(tiny_run, tmp_path):
     """With `cross_fit.folds=2` the gate of round 1 (fit on resume, 4 episodes) trains two fold policies, and its τ
     is the quantile of their discrepancies on the episodes each was not trained on, not of the round's policy on
-    its own training frames; round 2's gate has its own fold policies (warm-started from round 1's)."""
+    its own training frames; round 2's gate has its own fold policies (warm-started from round 1's), each trained
+    `steps_fraction` of its round's steps (rounded up)."""
     import shutil
 
     from lerobot_dagger.gating.bundle import GateBundle
@@ -327,11 +328,14 @@ def test_a_cross_fitted_gate_is_fit_on_the_fold_policies_discrepancies(tiny_run,
     out = tmp_path / "cross_fit"
     shutil.copytree(tiny_run, out)
     strategy = tiny_gated_strategy("safe_dagger")
-    strategy.cross_fit = CrossFitSettings(folds=2)
+    strategy.cross_fit = CrossFitSettings(folds=2, steps_fraction=0.5)
     run(tiny_run_config(out, strategy=strategy, rounds=2, eval_episodes=1, resume=True, resume_force=True))
     progress = read_progress(out)
     gate1, gate2 = (GateBundle.load(progress["gates"][r], "safe_dagger") for r in ("1", "2"))
     assert [Path(f).parent.parent.parent.name for f in gate1.folds] == ["fold_00", "fold_01"]
+    # train.steps=4 from scratch (round 1's folds), round_steps=3 warm-started (round 2's), the policy itself 3
+    assert [int(Path(f).parent.name) for f in gate1.folds + gate2.folds] == [2, 2, 2, 2]
+    assert int(Path(progress["checkpoints"]["2"]).parent.name) == 3
     assert all(Path(f, "model.safetensors").is_file() for f in gate1.folds + gate2.folds)
     assert gate1.folds != gate2.folds
     frames = load_frame_set(out / "dataset", [0, 1, 2, 3], PolicyRunner(progress["checkpoints"]["1"]), None,

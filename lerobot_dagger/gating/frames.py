@@ -11,6 +11,7 @@ fold's frames get the proposal of a policy trained on the other folds only (`gat
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,10 +34,20 @@ class CrossFitSettings:
     # 0: the round's policy on the frames it was trained on (in-sample). K >= 2: K more policies per round, fold k's
     # trained (LeRobot's trainer, the round's steps) on the episodes outside fold k, propose on fold k's frames.
     folds: int = 0
+    # Each fold policy trains this fraction of the round's steps (`train.steps`, or `train.round_steps` when
+    # warm-started from the previous round's fold policy), rounded up: the folds' cost against the policy's.
+    steps_fraction: float = 1.0
 
     def validate(self) -> None:
         if not isinstance(self.folds, int) or isinstance(self.folds, bool) or self.folds < 0 or self.folds == 1:
             raise ConfigError(f"cross_fit.folds={self.folds!r} is invalid; expected 0 (in-sample) or an integer >= 2")
+        fraction = self.steps_fraction
+        if isinstance(fraction, bool) or not isinstance(fraction, int | float) or not 0 < fraction <= 1:
+            raise ConfigError(f"cross_fit.steps_fraction={fraction!r} is invalid; expected a number in (0, 1]")
+
+    def fold_steps(self, steps: int) -> int:
+        """Optimizer steps of a fold policy whose round trains `steps`."""
+        return max(1, math.ceil(round(steps * self.steps_fraction, 6)))  # round: 0.07 · 1500 is 105.00000000000001
 
 
 def fold_of(episodes, folds: int) -> np.ndarray:
