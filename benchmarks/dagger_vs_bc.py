@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from contextlib import contextmanager
 from pathlib import Path
 
 from lerobot_dagger.loop import load_config, read_progress, run
@@ -111,18 +112,25 @@ def main() -> None:
         )
 
 
+@contextmanager
+def waiting_lock(path: Path):
+    """Hold an exclusive `flock` on `.<name>.lock` beside `path`, waiting for another benchmark process to let go."""
+    import fcntl
+
+    with open(path.with_name(f".{path.name}.lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
 def shared_round0(config_path: Path, overrides: list[str], out: Path, *, reeval: int = 0, reeval_envs: int = 1) -> Path:
     """Run (or find) round 0 of the preset in `out` (`--rounds=0`, as `bc`: no strategy's gate is fit on it), with
     `reeval` > 0 also its re-evaluation, which every fork then copies instead of repeating; a second process waits
-    here (a blocking `flock` beside `out`) until the first has made it, then finds it complete."""
-    import fcntl
-
+    here (`waiting_lock` beside `out`) until the first has made it, then finds it complete."""
     from lerobot_dagger.config import EvalSettings
     from lerobot_dagger.reevaluation import reevaluate_run
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out.with_name(f".{out.name}.lock"), "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with waiting_lock(out):
         if 0 not in read_progress(out)["completed_rounds"]:  # found complete: read only (others may be copying it)
             cfg = load_config(config_path, [f"--output_dir={out}", *overrides])
             cfg.rounds, cfg.resume, cfg.strategy = 0, out.exists(), BCConfig()
@@ -173,13 +181,10 @@ def reevaluate(configs, n: int, path: Path, *, title: str, num_envs: int = 1) ->
 
 def merge_rows(path: Path, rows: list[dict]) -> list[dict]:
     """Write `rows` to the JSON-lines file `path` in place of the rows of their runs (`run`), keeping the other runs'
-    rows first, under an exclusive `flock` beside `path` (processes of other strategies finish at any time);
-    returns the rows kept."""
-    import fcntl
-
+    rows first, under `waiting_lock(path)` (processes of other strategies finish at any time); returns the rows
+    kept."""
     runs = {r["run"] for r in rows}
-    with open(path.with_name(f".{path.name}.lock"), "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with waiting_lock(path):
         old = [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
         kept = [r for r in old if r["run"] not in runs]
         path.write_text("".join(json.dumps(r) + "\n" for r in kept + rows))
