@@ -30,9 +30,9 @@ from __future__ import annotations
 
 import argparse
 import json
-from contextlib import contextmanager
 from pathlib import Path
 
+from lerobot_dagger.dataset_lock import waiting_lock
 from lerobot_dagger.loop import load_config, read_progress, run
 from lerobot_dagger.strategies import BCConfig, strategy_from_spec
 
@@ -110,16 +110,6 @@ def main() -> None:
             num_envs=args.reeval_envs,
             title=f"{args.config_path.name}: success on {args.reeval} held-out seeds vs expert labels",
         )
-
-
-@contextmanager
-def waiting_lock(path: Path):
-    """Hold an exclusive `flock` on `.<name>.lock` beside `path`, waiting for another benchmark process to let go."""
-    import fcntl
-
-    with open(path.with_name(f".{path.name}.lock"), "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        yield
 
 
 def shared_round0(config_path: Path, overrides: list[str], out: Path, *, reeval: int = 0, reeval_envs: int = 1) -> Path:

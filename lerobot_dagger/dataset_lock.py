@@ -1,5 +1,8 @@
 """One writer at a time per dataset: an advisory `flock` held by every command and API that writes.
 
+`waiting_lock(path)` is the blocking counterpart for folders several processes make once and then share (a
+benchmark's round 0, the fold policies of a shared round 0): the second process waits instead of being refused.
+
 The lock file sits beside the dataset folder (`<parent>/.<name>.lock`), so that a dataset that does not exist yet
 can be locked before it is created and the dataset folder itself holds only LeRobot's files. It records the
 holder's PID and command line for the refusal message. `flock` locks are released by the kernel when their holder
@@ -17,6 +20,8 @@ import json
 import os
 import sys
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from lerobot_dagger.errors import DaggerError
@@ -109,6 +114,17 @@ def locked_by_another_process(root: str | Path) -> bool:
             return True
         fcntl.flock(f, fcntl.LOCK_UN)
         return False
+
+
+@contextmanager
+def waiting_lock(path: str | Path) -> Iterator[None]:
+    """Hold an exclusive `flock` on `lock_path(path)` (`.<name>.lock` beside `path`), waiting while another process
+    holds it. Not re-entrant: one holder per process and path."""
+    lock = lock_path(path)
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        yield
 
 
 def _read_holder(f) -> dict:

@@ -6,14 +6,19 @@ the previous round's members like the policy) and, with cross-fitting, the fold 
 outside its fold, warm-started from the previous round's fold policy), computes the new policy's proposals and
 doubts (and the fold policies' held-out proposals) on every frame of rounds 0..r (`gating.frames`), lets the
 strategy fit its thresholds and networks (`GatedConfig.fit_gate`) and saves the bundle to
-`<round's train dir>/gate/`. `gate_metrics` reads a collected round's gate numbers off the
+`<round's train dir>/gate/`. A run forked from another's round 0 (`round0_from`) takes its round-0 extra
+policies from that run's `train/round_00/extras/`, where the first fork that needs one trains it (forks of one
+round 0 differ in their strategy, not in these policies: each is keyed by the content hash of what it is trained
+from, `extra_key`). `gate_metrics` reads a collected round's gate numbers off the
 dataset: steps gated, switches, and the gate score's accuracy / AUROC against the states the learner got wrong.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import os
 import shutil
 import time
 from dataclasses import replace
@@ -22,7 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_dagger import schema
+from lerobot_dagger.checkpoints import checkpoint_hash
 from lerobot_dagger.config import TrainSettings
+from lerobot_dagger.dataset_lock import waiting_lock
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.gating.bundle import GateBundle
 from lerobot_dagger.gating.doubt import DoubtEstimator
@@ -36,6 +43,10 @@ from lerobot_dagger.training import train_policy, training_episodes
 logger = logging.getLogger(__name__)
 
 GATE_DIR = "gate"
+#: The folder of a round-0 source run's `train/round_00/` that holds the extra policies its forks share
+SHARED_EXTRAS = "extras"
+#: In a shared extras folder, the file a completed extra policy's folder holds: its key and checkpoint
+EXTRA_JSON = "extra.json"
 
 
 def bootstrap_weights(episodes: list[int], seed: int) -> dict[int, float]:
@@ -50,18 +61,61 @@ def _previous(previous_gate: str | None, settings: TrainSettings, kind: str) -> 
     return getattr(GateBundle.load(previous_gate), kind) if previous_gate and settings.mode == "finetune" else []
 
 
+def extra_key(*, dataset_root: Path, weights: dict[int, float], settings: TrainSettings, seed: int,
+              init_from: str | None, policy, rounds: list[int]) -> str:
+    """Content hash "sha256:<hex>" of everything an extra policy's training reads: the episode table's rows of the
+    episodes it trains on, their weights, the policy config, the train settings, the seed, the rounds and the
+    weights it starts from."""
+    import draccus
+
+    table = read_episode_table(dataset_root)
+    rows = table[table["episode_index"].isin(list(weights))]
+    with draccus.config_type("json"):
+        configs = json.dumps([draccus.encode(policy), draccus.encode(settings)], default=str, sort_keys=True)
+    doc = {"episodes": rows.to_json(orient="records", default_handler=str), "weights": sorted(weights.items()),
+           "configs": configs, "seed": seed, "rounds": list(rounds),
+           "init_from": checkpoint_hash(init_from) if init_from else None}
+    return "sha256:" + hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
 def _train_extra(out: Path, init_from: str | None, weights: dict[int, float], *, dataset_root: Path,
-                 settings: TrainSettings, seed: int, **training) -> str:
-    """One of a gate's extra policies, trained into `out` (a folder a kill left half-written is retrained)."""
+                 settings: TrainSettings, seed: int, shared: Path | None = None, **training) -> str:
+    """One of a gate's extra policies, trained into `out` (a folder a kill left half-written is retrained).
+
+    With `shared` (a folder several runs read), the policy is taken from `shared/<key>/` when one trained from the
+    same inputs is complete there (`extra_key`), else trained there first (one process at a time per key; a second
+    waits), then copied into `out`, so that the run keeps its own copy."""
     if out.exists():
         shutil.rmtree(out)
-    result = train_policy(dataset_root, output_dir=out, settings=settings, init_from=init_from, seed=seed,
-                          episode_weights=weights, **training)
-    return str(result.checkpoint_dir)
+    if shared is None:
+        result = train_policy(dataset_root, output_dir=out, settings=settings, init_from=init_from, seed=seed,
+                              episode_weights=weights, **training)
+        return str(result.checkpoint_dir)
+    key = extra_key(dataset_root=dataset_root, weights=weights, settings=settings, seed=seed, init_from=init_from,
+                    policy=training["policy"], rounds=training["rounds"])
+    cached = Path(shared) / key.removeprefix("sha256:")[:16]
+    with waiting_lock(cached):
+        if not (cached / EXTRA_JSON).is_file():
+            if cached.exists():  # a kill during its training
+                shutil.rmtree(cached)
+            result = train_policy(dataset_root, output_dir=cached, settings=settings, init_from=init_from,
+                                  seed=seed, episode_weights=weights, **training)
+            (cached / EXTRA_JSON).write_text(json.dumps(
+                {"key": key, "checkpoint": os.path.relpath(result.checkpoint_dir, cached)}))
+        else:
+            logger.info("extra policy %s: trained by an earlier fork, copied from %s", out.name, cached)
+        checkpoint = json.loads((cached / EXTRA_JSON).read_text())["checkpoint"]
+        staging = out.with_name(f".{out.name}.copy")
+        if staging.exists():
+            shutil.rmtree(staging)
+        shutil.copytree(cached, staging, symlinks=True, ignore=shutil.ignore_patterns(EXTRA_JSON))
+    staging.rename(out)
+    return str(out / checkpoint)
 
 
 def train_members(strategy: GatedConfig, *, dataset_root: Path, train_dir: Path, policy, settings: TrainSettings,
-                  rounds: list[int], repo_id: str, seed: int, previous_gate: str | None) -> list[str]:
+                  rounds: list[int], repo_id: str, seed: int, previous_gate: str | None,
+                  shared: Path | None = None) -> list[str]:
     """Checkpoints of the ensemble's members 1..K−1 of this round (member 0 is the round's policy)."""
     episodes = training_episodes(dataset_root, rounds)
     previous = _previous(previous_gate, settings, "members")
@@ -71,12 +125,13 @@ def train_members(strategy: GatedConfig, *, dataset_root: Path, train_dir: Path,
         members.append(_train_extra(
             train_dir / "members" / f"member_{k:02d}", previous[k - 1] if len(previous) >= k else None,
             bootstrap_weights(episodes, member_seed), dataset_root=dataset_root, settings=settings, seed=member_seed,
-            policy=policy, rounds=rounds, repo_id=repo_id))
+            shared=shared, policy=policy, rounds=rounds, repo_id=repo_id))
     return members
 
 
 def train_folds(strategy: GatedConfig, *, dataset_root: Path, train_dir: Path, policy, settings: TrainSettings,
-                rounds: list[int], repo_id: str, seed: int, previous_gate: str | None) -> list[str]:
+                rounds: list[int], repo_id: str, seed: int, previous_gate: str | None,
+                shared: Path | None = None) -> list[str]:
     """Checkpoints of this round's K fold policies (`strategy.cross_fit.folds`): fold k's trained on the episodes of
     rounds 0..r outside fold k (`gating.frames.fold_of`), with the round's settings, `cross_fit.steps_fraction` of
     its steps, and seed·1000 + 100 + k.
@@ -94,18 +149,21 @@ def train_folds(strategy: GatedConfig, *, dataset_root: Path, train_dir: Path, p
                             round_steps=None if settings.round_steps is None else steps(settings.round_steps))
     return [_train_extra(train_dir / "folds" / f"fold_{k:02d}", previous[k] if len(previous) > k else None,
                          {int(e): 1.0 for e in episodes[fold != k]}, dataset_root=dataset_root, settings=fold_settings,
-                         seed=seed * 1000 + 100 + k, policy=policy, rounds=rounds, repo_id=repo_id)
+                         seed=seed * 1000 + 100 + k, shared=shared, policy=policy, rounds=rounds, repo_id=repo_id)
             for k in range(folds)]
 
 
 def fit_round_gate(strategy: GatedConfig, *, dataset_root: Path, checkpoint: str, train_dir: Path, policy,
                    settings: TrainSettings, rounds: list[int], repo_id: str, seed: int,
-                   previous_gate: str | None = None) -> Path:
-    """Fit and save the gate of the policy at `checkpoint` (trained on `rounds`); returns the gate folder."""
+                   previous_gate: str | None = None, shared_extras: Path | None = None) -> Path:
+    """Fit and save the gate of the policy at `checkpoint` (trained on `rounds`); returns the gate folder.
+
+    `shared_extras`: a folder of extra policies (ensemble members, fold policies) shared with other runs
+    (`_train_extra`), e.g. the round-0 source's for a forked round 0."""
     t0 = time.perf_counter()
     doubt_settings = strategy.doubt_settings
     extra = dict(dataset_root=dataset_root, train_dir=Path(train_dir), previous_gate=previous_gate, seed=seed,
-                 policy=policy, settings=settings, rounds=rounds, repo_id=repo_id)
+                 policy=policy, settings=settings, rounds=rounds, repo_id=repo_id, shared=shared_extras)
     members = []
     if doubt_settings is not None and doubt_settings.estimator == "ensemble":
         members = train_members(strategy, **extra)

@@ -54,7 +54,7 @@ from lerobot_dagger.dataset_lock import DatasetLock
 from lerobot_dagger.dataset_tools import copy_dataset
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.evaluate import evaluate
-from lerobot_dagger.gate_training import fit_round_gate, gate_metrics
+from lerobot_dagger.gate_training import SHARED_EXTRAS, fit_round_gate, gate_metrics
 from lerobot_dagger.gating.bundle import GateBundle
 from lerobot_dagger.plots import RUN_FIGURE, plot_runs
 from lerobot_dagger.provenance import INFO, atomic_write_bytes, read_episode_table, write_info_backup
@@ -284,11 +284,15 @@ def _run_round(cfg: RunConfig, out: Path, r: int, checkpoint: str | None, gate: 
 
 
 def _fit_gate(cfg: RunConfig, out: Path, r: int, checkpoint: str, previous_gate: str | None) -> str:
-    """Fit the gated strategy's gate of round `r`'s checkpoint (saved in the round's training folder)."""
+    """Fit the gated strategy's gate of round `r`'s checkpoint (saved in the round's training folder); a run forked
+    from another's round 0 shares that round's extra policies with the other forks (`gate_training._train_extra`)."""
+    shared = None
+    if r == 0 and cfg.round0_from is not None:
+        shared = Path(cfg.round0_from) / "train" / "round_00" / SHARED_EXTRAS
     return str(fit_round_gate(
         cfg.strategy, dataset_root=out / "dataset", checkpoint=checkpoint, train_dir=out / "train" / f"round_{r:02d}",
         policy=cfg.policy, settings=cfg.train, rounds=list(range(r + 1)), repo_id=f"local/{out.name}", seed=cfg.seed,
-        previous_gate=previous_gate,
+        previous_gate=previous_gate, shared_extras=shared,
     ))
 
 
@@ -363,7 +367,7 @@ def fork_round0(src: Path, cfg: RunConfig) -> Path:
     copy_dataset(src / "dataset", staging / "dataset")
     write_info_backup(staging / "dataset", f"local/{out.name}")  # the repo id the run's own rounds use
     shutil.copytree(src / "train" / "round_00", staging / "train" / "round_00",
-                    ignore=shutil.ignore_patterns("gate", "members", "folds"))
+                    ignore=shutil.ignore_patterns("gate", "members", "folds", SHARED_EXTRAS))
     row = next(r for r in map(json.loads, (src / "metrics.jsonl").read_text().splitlines()) if r["round"] == 0)
     row = {k: v for k, v in row.items() if not k.startswith("gate_")}
     row |= {"run": out.name, "strategy": cfg.strategy.type, "checkpoint": new}

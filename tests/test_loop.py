@@ -467,3 +467,55 @@ def test_round0_from_refuses_a_source_it_cannot_stand_for_before_writing(tiny_ru
     with pytest.raises(ConfigError, match="expected a run folder with a completed round 0 .no progress.json"):
         run(tiny_run_config(tmp_path / "c", round0_from=tmp_path / "nothing"))
     assert not any(p.name in {"a", "b", "c"} or p.name.endswith(".fork") for p in tmp_path.iterdir())
+
+
+def test_forks_of_one_round0_train_its_fold_policies_once(tmp_path, monkeypatch):
+    """Gated forks of one round 0 with the same cross-fitting: the first trains the round-0 fold policies in the
+    source's `train/round_00/extras`, a second (another strategy) copies them into its own folder without training
+    (the same weights); a cached policy a kill left without its `extra.json` is trained again, the other reused."""
+    import lerobot_dagger.gate_training as gate_training
+    from lerobot_dagger.gating.bundle import GateBundle
+    from lerobot_dagger.gating.frames import CrossFitSettings
+
+    trained = []
+    train_policy = gate_training.train_policy
+
+    def counting(root, *, output_dir, **kwargs):
+        trained.append(Path(output_dir))
+        return train_policy(root, output_dir=output_dir, **kwargs)
+
+    monkeypatch.setattr(gate_training, "train_policy", counting)
+
+    def fork(name: str, strategy: str) -> tuple[Path, list[str]]:
+        gated = tiny_gated_strategy(strategy)
+        gated.cross_fit = CrossFitSettings(folds=2, steps_fraction=0.5)
+        out = run(tiny_run_config(tmp_path / name, strategy=gated, eval_episodes=1, round0_from=base))
+        return out, GateBundle.load(read_progress(out)["gates"]["0"]).folds
+
+    base = run(tiny_run_config(tmp_path / "round0", rounds=0, eval_episodes=1))
+    shared = base / "train" / "round_00" / gate_training.SHARED_EXTRAS
+    a, folds_a = fork("a", "safe_dagger")
+    assert [p.parent for p in trained] == [shared, shared] + [a / "train" / "round_01" / "folds"] * 2
+    trained.clear()
+    b, folds_b = fork("b", "lazy_dagger")
+    assert [p.parent for p in trained] == [b / "train" / "round_01" / "folds"] * 2  # round 0's copied, not trained
+    assert all(f.startswith(str(b / "train" / "round_00" / "folds")) for f in folds_b)
+    for fa, fb in zip(folds_a, folds_b, strict=True):
+        assert Path(fa, "model.safetensors").read_bytes() == Path(fb, "model.safetensors").read_bytes()
+    assert int(Path(folds_b[0]).parent.name) == 2  # half of train.steps=4
+
+    cached = sorted(p for p in shared.iterdir() if p.is_dir())
+    assert len(cached) == 2
+    (cached[1] / gate_training.EXTRA_JSON).unlink()  # as a kill during its training leaves it
+    trained.clear()
+    fork("c", "safe_dagger")
+    assert [p for p in trained if p.parent == shared] == [cached[1]]
+    assert not (a / "train" / "round_00" / gate_training.SHARED_EXTRAS).exists()
+
+    cfg = tiny_run_config(base)
+    key = dict(dataset_root=base / "dataset", weights={0: 1.0}, settings=cfg.train, seed=100, init_from=None,
+               policy=cfg.policy, rounds=[0])
+    assert gate_training.extra_key(**key) == gate_training.extra_key(**key)
+    for change in ({"weights": {1: 1.0}}, {"seed": 101}, {"settings": TrainSettings(steps=5)},
+                   {"policy": tiny_act(dim_model=16)}, {"init_from": read_progress(base)["checkpoints"]["0"]}):
+        assert gate_training.extra_key(**key | change) != gate_training.extra_key(**key), change
