@@ -1,7 +1,9 @@
 # Transfer cube, state observations, a small diffusion policy on CPU (2 cores): 20 demos, then 4 rounds of
 # HG-DAgger. The ACT preset (transfer_cube_cpu.yaml) with its policy swapped: a 1-D UNet of (64, 128, 256) over
 # 2 observation steps, 16-step horizon, 8 executed; DDIM with 10 denoising steps at inference (DDPM's 100 would
-# cost 10x per chunk); the loss masked past a labelled segment; object poses min-max normalized like the state.
+# cost 10x per chunk); the network predicts the clean action chunk (prediction_type: sample), not the noise: at
+# this training length the noise-predicting default samples chunks 0.1 rad apart where every demo acts alike
+# (README, "Diffusion"); the loss masked past a labelled segment; object poses min-max normalized like the state.
 output_dir: outputs/transfer_cube_diffusion_cpu
 scene:
   task: transfer_cube
@@ -31,6 +33,7 @@ policy:
   noise_scheduler_type: DDIM
   num_train_timesteps: 100
   num_inference_steps: 10
+  prediction_type: sample
   do_mask_loss_for_padding: true
   optimizer_lr: 0.001
   normalization_mapping:

@@ -362,3 +362,33 @@ def test_supervision_gap_reads_a_gated_round_against_its_thresholds(tmp_path, ca
         gap.main(["--run", str(out), "--round", "2"])
     with pytest.raises(SystemExit):  # not a run folder
         gap.main(["--run", str(tmp_path)])
+
+
+def test_sample_spread_is_zero_for_a_deterministic_policy_and_not_for_a_diffusion_one(tmp_path, capsys):
+    """ACT in eval mode gives the same action on every draw; an (untrained) diffusion policy samples its chunk from
+    noise, so its draws differ."""
+    pytest.importorskip("diffusers")
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    from lerobot_dagger.loop import read_progress
+    from lerobot_dagger.training import train_policy
+
+    sample_spread = _script("sample_spread")
+    cfg = tiny_run_config(tmp_path / "run", rounds=0, eval_episodes=1)
+    base = run(cfg)
+    act = read_progress(base)["checkpoints"]["0"]
+    diffusion = DiffusionConfig(n_obs_steps=2, horizon=8, n_action_steps=4, drop_n_last_frames=3, down_dims=(16, 32),
+                                kernel_size=3, n_groups=4, diffusion_step_embed_dim=16, num_train_timesteps=10,
+                                pretrained_backbone_weights=None, device="cpu", push_to_hub=False)
+    noisy = train_policy(base / "dataset", repo_id="local/run", policy=diffusion, output_dir=tmp_path / "diffusion",
+                         settings=TrainSettings(steps=2, batch_size=4)).checkpoint_dir
+    stds, errors = sample_spread.spread(act, cfg, seed=0, every=5, samples=3)
+    assert stds.shape == errors.shape == (4,) and np.all(stds < 1e-6) and np.all(errors > 0)  # float32 rounding
+    stds, _ = sample_spread.spread(noisy, cfg, seed=0, every=5, samples=3)
+    assert np.all(stds > 1e-3)
+    preset = tmp_path / "tiny.json"
+    save_config(cfg, preset)
+    assert sample_spread.main([act, str(noisy), "--config_path", str(preset), "--every", "10", "--samples", "2"]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if " states, " in line]
+    assert "(act, prediction_type=-): 2 states, first-action std (largest dim) mean 0.0000" in lines[0]
+    assert "(diffusion, prediction_type=epsilon): 2 states" in lines[1] and len(lines) == 2
