@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -287,8 +288,9 @@ def _fit_gate(cfg: RunConfig, out: Path, r: int, checkpoint: str, previous_gate:
     """Fit the gated strategy's gate of round `r`'s checkpoint (saved in the round's training folder); a run forked
     from another's round 0 shares that round's extra policies with the other forks (`gate_training._train_extra`)."""
     shared = None
-    if r == 0 and cfg.round0_from is not None:
-        shared = Path(cfg.round0_from) / "train" / "round_00" / SHARED_EXTRAS
+    source = None if cfg.round0_from is None else Path(cfg.round0_from) / "train" / "round_00"
+    if r == 0 and source is not None and os.access(source, os.W_OK):  # a read-only source: train them here
+        shared = source / SHARED_EXTRAS
     return str(fit_round_gate(
         cfg.strategy, dataset_root=out / "dataset", checkpoint=checkpoint, train_dir=out / "train" / f"round_{r:02d}",
         policy=cfg.policy, settings=cfg.train, rounds=list(range(r + 1)), repo_id=f"local/{out.name}", seed=cfg.seed,
