@@ -36,7 +36,7 @@ from lerobot_dagger.gating.doubt import DoubtEstimator
 from lerobot_dagger.gating.frames import fold_of, load_frame_set, read_frames
 from lerobot_dagger.gating.thresholds import accuracy, auroc
 from lerobot_dagger.policy_runner import PolicyRunner
-from lerobot_dagger.provenance import read_episode_table
+from lerobot_dagger.provenance import atomic_write_bytes, read_episode_table
 from lerobot_dagger.strategies.gated import GatedConfig
 from lerobot_dagger.training import train_policy, training_episodes
 
@@ -100,8 +100,8 @@ def _train_extra(out: Path, init_from: str | None, weights: dict[int, float], *,
                 shutil.rmtree(cached)
             result = train_policy(dataset_root, output_dir=cached, settings=settings, init_from=init_from,
                                   seed=seed, episode_weights=weights, **training)
-            (cached / EXTRA_JSON).write_text(json.dumps(
-                {"key": key, "checkpoint": os.path.relpath(result.checkpoint_dir, cached)}))
+            atomic_write_bytes(cached / EXTRA_JSON, json.dumps(
+                {"key": key, "checkpoint": os.path.relpath(result.checkpoint_dir, cached)}).encode(), durable=True)
         else:
             logger.info("extra policy %s: trained by an earlier fork, copied from %s", out.name, cached)
         checkpoint = json.loads((cached / EXTRA_JSON).read_text())["checkpoint"]
