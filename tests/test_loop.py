@@ -356,6 +356,19 @@ def test_more_folds_than_round0_episodes_are_refused_before_anything_is_written(
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("strategy", ["safe_dagger", "thrifty_dagger"])
+def test_a_gate_on_a_policy_with_an_observation_window_is_refused_before_anything_is_written(tmp_path, strategy):
+    """Gates and doubt plan fresh chunks at single frames; diffusion reads two observations, so it is refused there
+    (and kept for the strategies that only execute its actions)."""
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    diffusion = DiffusionConfig(n_obs_steps=2, device="cpu", push_to_hub=False, pretrained_backbone_weights=None)
+    with pytest.raises(ConfigError, match=f"strategy.type='{strategy}' .* policy.n_obs_steps=2 \\(diffusion\\)"):
+        run(tiny_run_config(tmp_path / "out", strategy=tiny_gated_strategy(strategy), policy=diffusion))
+    assert not (tmp_path / "out").exists()
+    tiny_run_config(tmp_path / "out", strategy=HGDAggerConfig(), policy=diffusion).validate()
+
+
 def test_reevaluation_evaluates_each_round_once_and_resumes_from_its_cache(tiny_run):
     """Every round's checkpoint on more held-out seeds, in round order, cached in the run's folder; a second call
     evaluates nothing again, and a cache cut short (a killed benchmark) is completed with the missing round only."""
