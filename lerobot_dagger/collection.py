@@ -101,8 +101,13 @@ def open_recorder(dataset_root: Path, scene: SceneSettings, collection: Collecti
     return recorder, None
 
 
+def _checkpoint_config(checkpoint: str) -> dict:
+    """The policy config a checkpoint was saved with (its `config.json`, as written)."""
+    return json.loads((resolve_checkpoint(checkpoint) / "config.json").read_text())
+
+
 def _checkpoint_chunk_size(checkpoint: str) -> int:
-    config = json.loads((resolve_checkpoint(checkpoint) / "config.json").read_text())
+    config = _checkpoint_config(checkpoint)
     return int(config.get("chunk_size") or config.get("horizon") or 1)
 
 
@@ -186,6 +191,8 @@ def collect_round(
     if checkpoint is not None:
         check_policy_features(checkpoint, scene.features(collection.use_videos),
                               where=f"task={scene.task}, obs_type={scene.obs_type}")
+        policy = _checkpoint_config(checkpoint)
+        strategy.check_policy(policy["type"], policy.get("n_obs_steps") or 1)
     recorder, table = open_recorder(dataset_root, scene, collection, repo_id)
     done = set() if table is None else set(table.loc[table["dagger_round"] == round_index, "seed"].dropna().astype(int))
     todo = [s for s in seeds if s not in done]

@@ -131,14 +131,7 @@ class RunConfig:
         if self.initial_dataset is None and folds > self.initial_demos:
             raise ConfigError(f"strategy.cross_fit.folds={folds!r} is invalid with initial_demos="
                               f"{self.initial_demos}; expected at most as many folds as round 0's episodes")
-        window = getattr(self.policy, "n_obs_steps", 1)
-        if window > 1 and (self.strategy.needs_signals or self.strategy.doubt_settings is not None
-                           or isinstance(self.strategy, GatedConfig)):
-            # PolicyRunner.chunks plans from single frames; a window of past observations is not assembled there yet
-            raise ConfigError(f"strategy.type={self.strategy.type!r} plans fresh chunks at single frames, which "
-                              f"policy.n_obs_steps={window} ({self.policy.type}) cannot take yet; expected a policy "
-                              f"with n_obs_steps=1 (e.g. act) for this strategy, or a strategy without a gate or "
-                              f"doubt (bc, dagger, hg_dagger, stagger, warm_stagger, cr_dagger)")
+        self.strategy.check_policy(self.policy.type, getattr(self.policy, "n_obs_steps", 1))
         if self.train.mode == "residual":
             expected = f"{self.policy.type}_residual"
             if self.train.residual.type != expected:

@@ -367,6 +367,9 @@ def test_a_gate_on_a_policy_with_an_observation_window_is_refused_before_anythin
         run(tiny_run_config(tmp_path / "out", strategy=tiny_gated_strategy(strategy), policy=diffusion))
     assert not (tmp_path / "out").exists()
     tiny_run_config(tmp_path / "out", strategy=HGDAggerConfig(), policy=diffusion).validate()
+    tiny_gated_strategy(strategy).check_policy("act", 1)  # what `collect_round` asks of a checkpoint's config too
+    with pytest.raises(ConfigError, match="policy.n_obs_steps=2"):
+        tiny_gated_strategy(strategy).check_policy("diffusion", 2)
 
 
 def test_reevaluation_evaluates_each_round_once_and_resumes_from_its_cache(tiny_run):
