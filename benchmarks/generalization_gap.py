@@ -58,8 +58,8 @@ def expert_episode(env, expert, runner, seed: int, post_success_steps: int):
 
 def chunk_errors(runner, batch: dict, actions: np.ndarray, std: np.ndarray) -> np.ndarray:
     """(T, 14): per state, mean over the chunk of |predicted − executed| / std per action dimension."""
-    chunk = runner.chunks(batch)
     n = len(actions)
+    chunk = runner.chunks(runner.windows(batch, np.zeros(n, np.int64)))  # one episode's frames
     out = np.empty((n, actions.shape[1]))
     for t in range(n):
         k = min(chunk.shape[1], n - t)

@@ -109,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
                                                            "policy_action", "dagger_round", "control_source",
                                                            "expert_labeled"])
 
-    obs = {k: np.stack(frames[k].to_numpy()).astype(np.float32) for k in runner.input_keys}
+    obs = runner.windows({k: np.stack(frames[k].to_numpy()).astype(np.float32) for k in runner.input_keys},
+                         frames["episode_index"].to_numpy())
     fresh = first_actions(runner, obs)
     gate = progress.get("gates", {}).get(str(args.round - 1))
     folds = GateBundle.load(gate).folds if gate else []

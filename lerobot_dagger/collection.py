@@ -191,8 +191,6 @@ def collect_round(
     if checkpoint is not None:
         check_policy_features(checkpoint, scene.features(collection.use_videos),
                               where=f"task={scene.task}, obs_type={scene.obs_type}")
-        policy = _checkpoint_config(checkpoint)
-        strategy.check_policy(policy["type"], policy.get("n_obs_steps") or 1)
     recorder, table = open_recorder(dataset_root, scene, collection, repo_id)
     done = set() if table is None else set(table.loc[table["dagger_round"] == round_index, "seed"].dropna().astype(int))
     todo = [s for s in seeds if s not in done]

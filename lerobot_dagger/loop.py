@@ -131,7 +131,6 @@ class RunConfig:
         if self.initial_dataset is None and folds > self.initial_demos:
             raise ConfigError(f"strategy.cross_fit.folds={folds!r} is invalid with initial_demos="
                               f"{self.initial_demos}; expected at most as many folds as round 0's episodes")
-        self.strategy.check_policy(self.policy.type, getattr(self.policy, "n_obs_steps", 1))
         if self.train.mode == "residual":
             expected = f"{self.policy.type}_residual"
             if self.train.residual.type != expected:

@@ -11,8 +11,9 @@ One step of an episode (see `run_episode`)::
     obs    = env.step(exec)
 
 Action chunking on a handover: whenever control passes between learner and expert (either way) the learner's
-queued chunk is dropped (`policy.reset()`), so after the expert hands back, the learner re-plans from the state
-the expert left it in instead of replaying actions planned before the takeover.
+queued chunk is dropped (`policy.handover()`; the observation history a windowed policy reads is kept), so after
+the expert hands back, the learner re-plans from the state the expert left it in instead of replaying actions
+planned before the takeover.
 
 Parallelism: `iter_episodes(spec, seeds, num_envs=N)` runs episodes in N worker processes (each builds its own
 env, expert and learner once); results come back in seed order, and each episode depends only on its seed, so
@@ -137,7 +138,7 @@ def run_episode(
             decision = strategy.decide(proposal, label, _signals(strategy, obs, policy, doubt))
         executed = proposal if strategy is None else strategy.execute(decision, proposal, label)
         if uses_policy and expert_in_control is not None and decision.expert_acts != expert_in_control:
-            policy.reset()  # handover: the queued chunk was planned for a different situation
+            policy.handover()  # the queued chunk was planned for a different situation
         expert_in_control = decision.expert_acts
         if features is not None:
             frame = make_frame(obs, features, decision, label, executed, proposal)
@@ -200,7 +201,7 @@ def _signals(strategy: Strategy, obs: dict, policy: PolicyRunner | None, doubt: 
         return None
     keys = strategy.gate.feature_keys if strategy.gate is not None else []
     features = features_of(schema.observation_to_frame(obs, {k: {} for k in keys}), keys) if keys else None
-    frames = policy.frames(obs)
+    frames = policy.window()  # the state `policy.act(obs)` has just seen, with its observation window
     value = float(doubt.doubt(frames)[0]) if doubt is not None else float("nan")
     # Only a hand-back decision reads it: one more forward per step while the expert is in control, none otherwise.
     fresh = policy.first_actions(frames)[0] if getattr(strategy, "expert_in_control", False) else None

@@ -175,6 +175,18 @@ def tiny_act(**overrides):
     return ACTConfig(**(kwargs | overrides))
 
 
+def tiny_diffusion(**overrides):
+    """A tiny state-observation diffusion policy reading 2 observations (trains a few steps in seconds on CPU)."""
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    kwargs = dict(
+        n_obs_steps=2, horizon=8, n_action_steps=4, drop_n_last_frames=3, down_dims=(16, 32), kernel_size=3,
+        n_groups=4, diffusion_step_embed_dim=16, num_train_timesteps=10, pretrained_backbone_weights=None,
+        push_to_hub=False, device="cpu",
+    )
+    return DiffusionConfig(**(kwargs | overrides))
+
+
 def tiny_run_config(out: Path | None, *, scene=None, collection=None, train=None, eval_episodes: int = 2, **overrides):
     """A `RunConfig` of the loop at tiny size: 20-step episodes, 2 demos, 1 round of 2 β-DAgger rollouts."""
     from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig

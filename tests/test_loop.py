@@ -12,7 +12,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fixtures import TINY_ACT_ARGS, data_frames, read_entities, tiny_act, tiny_gated_strategy, tiny_run_config
+from fixtures import (
+    TINY_ACT_ARGS,
+    data_frames,
+    read_entities,
+    tiny_act,
+    tiny_diffusion,
+    tiny_gated_strategy,
+    tiny_run_config,
+)
 
 from lerobot_dagger import schema
 from lerobot_dagger.collection import collect_round, collection_seed
@@ -356,20 +364,23 @@ def test_more_folds_than_round0_episodes_are_refused_before_anything_is_written(
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("strategy", ["safe_dagger", "thrifty_dagger"])
-def test_a_gate_on_a_policy_with_an_observation_window_is_refused_before_anything_is_written(tmp_path, strategy):
-    """Gates and doubt plan fresh chunks at single frames; diffusion reads two observations, so it is refused there
-    (and kept for the strategies that only execute its actions)."""
-    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+def test_a_gated_strategy_plans_with_a_policy_that_reads_an_observation_window(tmp_path):
+    """ThriftyDAgger (its gate fit on dataset windows, doubt from diffusion's sampling at the rollout's windows, the
+    Q network on the state) with a diffusion learner reading two observations: round 1 is collected under round 0's
+    gate, gated where its scores say, and round 1's gate is fit."""
+    from lerobot_dagger.gating.bundle import GateBundle
 
-    diffusion = DiffusionConfig(n_obs_steps=2, device="cpu", push_to_hub=False, pretrained_backbone_weights=None)
-    with pytest.raises(ConfigError, match=f"strategy.type='{strategy}' .* policy.n_obs_steps=2 \\(diffusion\\)"):
-        run(tiny_run_config(tmp_path / "out", strategy=tiny_gated_strategy(strategy), policy=diffusion))
-    assert not (tmp_path / "out").exists()
-    tiny_run_config(tmp_path / "out", strategy=HGDAggerConfig(), policy=diffusion).validate()
-    tiny_gated_strategy(strategy).check_policy("act", 1)  # what `collect_round` asks of a checkpoint's config too
-    with pytest.raises(ConfigError, match="policy.n_obs_steps=2"):
-        tiny_gated_strategy(strategy).check_policy("diffusion", 2)
+    out = tmp_path / "out"
+    run(tiny_run_config(out, strategy=tiny_gated_strategy("thrifty_dagger"), policy=tiny_diffusion(),
+                        eval_episodes=1))
+    progress = read_progress(out)
+    assert progress["completed_rounds"] == [0, 1] and set(progress["gates"]) == {"0", "1"}
+    gate0 = GateBundle.load(progress["gates"]["0"], "thrifty_dagger")
+    frames = data_frames(out / "dataset")
+    round1 = frames[frames[schema.DAGGER_ROUND] == 1]
+    scores = round1[schema.GATE_SCORE].to_numpy(np.float64)
+    assert np.isfinite(scores).all() and scores.std() > 0  # novelty: the spread of diffusion's samples
+    assert np.isfinite(list(gate0.thresholds.values())).all()
 
 
 def test_reevaluation_evaluates_each_round_once_and_resumes_from_its_cache(tiny_run):

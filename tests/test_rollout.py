@@ -22,15 +22,17 @@ def checkpoint(tmp_path_factory) -> str:
     return read_progress(out)["checkpoints"]["0"]
 
 
-def test_handover_resets_the_learner_queue(checkpoint):
-    """With chunking, a handover drops the queued chunk: the learner re-plans right after every switch."""
+def test_handover_drops_the_learner_queue(checkpoint):
+    """With chunking, a handover drops the queued chunk: the learner re-plans right after every switch (and the
+    episode is reset once, at its start)."""
     from lerobot_dagger.policy_runner import PolicyRunner
 
     ckpt = checkpoint
     runner = PolicyRunner(ckpt)
-    resets = []
-    original = runner.reset
-    runner.reset = lambda: (resets.append(True), original())[1]
+    calls = []
+    reset, handover = runner.reset, runner.handover
+    runner.reset = lambda: (calls.append("reset"), reset())[1]
+    runner.handover = lambda: (calls.append("handover"), handover())[1]
     scene = SceneSettings(episode_length=30)
     env = scene.make_env()
 
@@ -52,7 +54,7 @@ def test_handover_resets_the_learner_queue(checkpoint):
     sources = [bool(f[schema.INTERVENTION][0]) for f in result.frames]
     switches = sum(a != b for a, b in zip(sources, sources[1:]))
     assert switches == 7
-    assert len(resets) == 1 + switches  # one reset at episode start, one per handover
+    assert calls == ["reset"] + ["handover"] * switches
 
 
 def test_parallel_collection_gives_identical_episodes(checkpoint):

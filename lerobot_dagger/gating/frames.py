@@ -164,7 +164,7 @@ def load_frame_set(root: Path, episodes: list[int], policy, doubt=None, folds=No
     ep = df["episode_index"].to_numpy(np.int64)
     n = len(df)
     nan = np.full((n, schema.ACTION_DIM), np.nan, np.float32)
-    inputs = {k: _stack(df[k]) for k in policy.input_keys}
+    inputs = policy.windows({k: _stack(df[k]) for k in policy.input_keys}, ep)  # (N, [n_obs_steps,] ...)
     proposal = first_actions(policy, inputs)
     heldout = heldout_proposals(folds, inputs, ep) if folds else None
     doubts = None

@@ -81,16 +81,6 @@ class StrategyConfig(draccus.ChoiceRegistry, abc.ABC):
         config's `doubt` field where it has one, else None."""
         return getattr(self, "doubt", None)
 
-    def check_policy(self, policy_type: str, n_obs_steps: int) -> None:
-        """Refuse a policy this strategy cannot plan with (`ConfigError` naming both): a gate or a doubt estimate
-        plans fresh chunks at single frames (`PolicyRunner.chunks`), which a policy reading a window of
-        `n_obs_steps` > 1 observations (diffusion) cannot take yet."""
-        if n_obs_steps > 1 and (self.needs_signals or self.doubt_settings is not None):
-            raise ConfigError(f"strategy.type={self.type!r} plans fresh chunks at single frames, which "
-                              f"policy.n_obs_steps={n_obs_steps} ({policy_type}) cannot take yet; expected a policy "
-                              f"with n_obs_steps=1 (e.g. act) for this strategy, or a strategy without a gate or "
-                              f"doubt (bc, dagger, hg_dagger, stagger, warm_stagger, cr_dagger)")
-
     @property
     def episodes_independent(self) -> bool:
         """False when an episode depends on the earlier ones of its round (online threshold refits): such rounds

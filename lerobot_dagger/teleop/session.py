@@ -134,7 +134,7 @@ def _episode(env, policy, arms, device, recorder, seed, collection, teleop, live
             elif ev == "arm":
                 logger.info("driving the %s arm", arms.switch_arm())
             elif ev == "correct":
-                policy.reset()  # handover: the queued chunk was planned for a different situation
+                policy.handover()  # the queued chunk was planned for a different situation
                 if correcting:
                     blend_from, blend_left = commanded.copy(), teleop.handover_steps
                 else:
