@@ -1,12 +1,14 @@
 """What a learned gate costs per control step: the learner alone vs the learner with each gate's extra work.
 
 Measured side by side on the same env states (a rollout of the expert on `--seeds` transfer-cube seeds, the
-learner asked at every state, as during collection), with the preset's ACT (trained for `--train-steps` steps on
-two expert demonstrations; the timings do not depend on how well it is trained):
+learner asked at every state, as during collection), with the preset's policy (ACT, or diffusion with its
+observation window; trained for `--train-steps` steps on two expert demonstrations; the timings do not depend on
+how well it is trained):
 
   * `act`:        `PolicyRunner.act` (the learner's proposal, mostly popped from its queued chunk);
   * `first`:      one fresh chunk prediction (`first_actions`), what every doubt candidate costs;
-  * `mc_dropout`: `DoubtEstimator` with M stochastic passes, one batched forward of M rows;
+  * `mc_dropout`: `DoubtEstimator` with M stochastic passes, one batched forward of M rows (diffusion: M samples,
+                  one batched denoising loop);
   * `ensemble`:   `DoubtEstimator` with K members, K forwards (the members are copies of the same checkpoint:
                   same cost as K distinct ones);
   * `classifier` / `twin_q`: the safe / lazy / thrifty gate networks on the state features.
@@ -91,8 +93,10 @@ def main(argv: list[str] | None = None) -> int:
                 observations.append(obs)
                 obs, *_ = env.step(expert.act(env.unwrapped.get_state()))
         n = len(observations)
-        frames = [runner.frames(o) for o in observations]
-        keys = [k for k in GATE_FEATURE_KEYS if k in frames[0] or k in runner.input_keys]
+        stacked = {k: np.concatenate([runner.frames(o)[k] for o in observations]) for k in runner.input_keys}
+        windows = runner.windows(stacked, np.repeat(np.arange(args.seeds), args.steps))  # each seed an episode
+        frames = [{k: v[i:i + 1] for k, v in windows.items()} for i in range(n)]
+        keys = [k for k in GATE_FEATURE_KEYS if k in runner.input_keys]
         feats = [features_of(observation_to_frame(o, {k: {} for k in keys}), keys)[None] for o in observations]
         mc = DoubtEstimator(DoubtSettings("mc_dropout", passes=args.passes), runner)
         ens = DoubtEstimator(DoubtSettings("ensemble", members=args.members), runner,
