@@ -4,6 +4,8 @@
 # cost 10x per chunk); the network predicts the clean action chunk (prediction_type: sample), not the noise: at
 # this training length the noise-predicting default samples chunks 0.1 rad apart where every demo acts alike
 # (README, "Diffusion"); the loss masked past a labelled segment; object poses min-max normalized like the state.
+# HG-DAgger's gate at half the ACT preset's distances (0.15 / 0.05): this policy's right arm drifts 0.1-0.25 rad
+# off the label in REACH before it closes the gripper early, and at 0.3 the gate fired only at the close.
 output_dir: outputs/transfer_cube_diffusion_cpu
 scene:
   task: transfer_cube
@@ -46,9 +48,9 @@ policy:
   device: cpu
 strategy:
   type: hg_dagger
-  threshold: 0.3
+  threshold: 0.15
   window: 3
-  release_threshold: 0.1
+  release_threshold: 0.05
   release_window: 5
   min_takeover_steps: 10
 train:
