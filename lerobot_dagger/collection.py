@@ -101,13 +101,8 @@ def open_recorder(dataset_root: Path, scene: SceneSettings, collection: Collecti
     return recorder, None
 
 
-def _checkpoint_config(checkpoint: str) -> dict:
-    """The policy config a checkpoint was saved with (its `config.json`, as written)."""
-    return json.loads((resolve_checkpoint(checkpoint) / "config.json").read_text())
-
-
 def _checkpoint_chunk_size(checkpoint: str) -> int:
-    config = _checkpoint_config(checkpoint)
+    config = json.loads((resolve_checkpoint(checkpoint) / "config.json").read_text())
     return int(config.get("chunk_size") or config.get("horizon") or 1)
 
 

@@ -117,6 +117,11 @@ class PolicyRunner:
         """Dataset frames (key → (N, ...) arrays ordered by episode then frame; `episode` (N,) their episode
         indices) → the policy's inputs there: (N, n_obs_steps, ...) windows (`window_rows`), or `inputs` as they
         are for a policy without a window."""
+        episode = np.asarray(episode).reshape(-1)
+        n = {len(v) for v in inputs.values()}
+        if n != {len(episode)}:
+            raise ValueError(f"windows(): {len(episode)} episode indices for inputs of {sorted(n)} rows; expected "
+                             f"one episode index per row")
         if self.n_obs_steps == 1:
             return inputs
         rows = window_rows(episode, self.n_obs_steps)

@@ -55,7 +55,7 @@ def test_actions_equal_lerobots_select_action_on_the_same_draws(diffusion_checkp
     stock = []
     with torch.inference_mode():
         for o in observations:
-            batch = runner.preprocessor(runner._tensors(runner.frames(o)))
+            batch = runner.preprocessor({k: torch.from_numpy(v) for k, v in runner.frames(o).items()})  # state only
             stock.append(runner.postprocessor(runner.policy.select_action(batch))[0].numpy())
     np.testing.assert_allclose(ours, np.stack(stock), rtol=0, atol=1e-6)
     assert np.abs(np.diff(ours, axis=0)).max() > 0  # the policy does act
@@ -87,3 +87,5 @@ def test_windows_during_an_episode_equal_those_built_over_its_frames(diffusion_c
     assert runner.first_actions(offline).shape == (9, 14)
     with pytest.raises(ValueError, match=r"reads windows of 2 observations, expected \(B, 2, \.\.\.\)"):
         runner.first_actions(frames)
+    with pytest.raises(ValueError, match="8 episode indices for inputs of \\[9\\] rows"):
+        runner.windows(frames, np.zeros(8, np.int64))
