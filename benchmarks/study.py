@@ -11,19 +11,26 @@ What it does (nothing else):
      strategy, so a first wave of jobs makes it once per (task, seed) in `<out>/runs/<task>/round0/seed<S>`
      (re-evaluated there too) and every arm whose overrides leave round 0 alone (`loop.ROUND0_MAY_DIFFER`) starts
      from a copy of it (`round0_from`); an arm whose overrides change it runs its own;
-  3. resumes: a job whose `job.json` is on disk is not run again (its rows are read back), an unfinished one
-     continues its run (`--resume=true`) and re-uses the evaluations already cached;
-  4. writes `<out>/study.csv` (a row per checkpoint), `<out>/study_<task>.png` (success against cumulative expert
-     labels, expert cost and context switches; one line per arm, the mean over seeds with a band from the lowest
-     to the highest seed) and `<out>/study.md` (the table, generated from the same rows); with `--readme FILE`
-     the table replaces what stands between `<!-- study-table:start -->` and `<!-- study-table:end -->` there.
+  3. keeps a record of every finished job in `records_dir` (`<task>/<arm>/seed<S>.json`: its CSV rows, wall time,
+     the versions it ran with and the job's resolved run config; small files, meant to be committed, so that the
+     study accumulates across machines and sessions): a job whose record matches its config today is not run
+     again, a record made with another config (a preset or strategy changed since) is stale and its job runs again
+     (the changed fields printed); an unfinished job continues its run (`--resume=true`) and re-uses the
+     evaluations already cached;
+  4. runs the jobs selected with `--tasks` / `--arms` / `--seeds` (default: all), and the shared round-0 jobs those
+     need, then writes from every record found (a partial study says which jobs it lacks): `<out>/study.csv` (a row
+     per checkpoint), `<out>/study_<task>.png` (success against cumulative expert labels, expert cost and context
+     switches; one line per arm, the mean over seeds with a band from the lowest to the highest seed) and
+     `<out>/study.md` (the table, generated from the same rows); with `--readme FILE` the table replaces what
+     stands between `<!-- study-table:start -->` and `<!-- study-table:end -->` there.
 
 Why submitit: the same `submit` / `result` calls run a job as a local process, in this process or as a SLURM job
 (one `AutoExecutor`, arrays with a parallelism limit), with the job's output and pickled result in a folder on
 disk; Ray would need a running cluster and its own scheduler for what is here a set of independent jobs.
 
 Usage:
-    MUJOCO_GL=egl HF_HUB_OFFLINE=1 python benchmarks/study.py --config configs/study.yaml [--readme README.md]
+    MUJOCO_GL=egl HF_HUB_OFFLINE=1 python benchmarks/study.py --config configs/study.yaml [--readme README.md] \
+        [--tasks transfer_cube] [--arms bc hg_dagger] [--seeds 0]
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ import argparse
 import csv
 import json
 import os
+import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -48,7 +56,10 @@ ROUND0 = "round0"
 #: CSV columns: one row per checkpoint (counts are cumulative over the run's rounds).
 COLUMNS = ("task", "arm", "strategy", "seed", "round", "expert_labels", "expert_cost", "expert_steps",
            "context_switches", "interventions", "success_rate", "success_ci_low", "success_ci_high",
-           "n_eval_episodes", "checkpoint")
+           "n_eval_episodes", "job_seconds", "checkpoint")
+#: Run-config fields a job's results do not depend on (where it runs and with how many processes).
+NOT_RESULTS = ("output_dir", "round0_from", "resume", "resume_force", "eval.num_envs", "eval.device",
+               "collection.num_envs", "collection.viz", "train.num_workers", "policy.device")
 #: x axes of the plots: CSV column → axis label.
 AXES = {"expert_labels": "cumulative expert labels", "expert_cost": "cumulative expert cost",
         "context_switches": "cumulative context switches"}
@@ -84,6 +95,8 @@ class StudyConfig:
 
     # Folder of the study's runs, job logs and outputs.
     output_dir: str = "outputs/study"
+    # Folder of the finished jobs' records (`<task>/<arm>/seed<S>.json`); empty: `<output_dir>/records`.
+    records_dir: str = ""
     # Task → its preset (a `lerobot-dagger run` YAML config of that task).
     tasks: dict[str, str] = field(default_factory=dict)
     # The strategies compared on every task.
@@ -158,12 +171,33 @@ class Job:
     reeval_episodes: int
     reeval_envs: int
     threads: int
+    # Where the job's record is written when it finishes (`<run_dir>/job.json` for a shared round 0).
+    record: str = ""
     # The shared round-0 run this job's run starts from (None: it runs its own round 0).
     round0_from: str | None = None
 
-    @property
-    def done_file(self) -> Path:
-        return Path(self.run_dir) / "job.json"
+    def run_config(self):
+        """The job's `RunConfig`: its preset with its seed, overrides and strategy, writing to `run_dir`."""
+        from lerobot_dagger.loop import load_config
+        from lerobot_dagger.strategies import strategy_from_spec
+
+        cfg = load_config(Path(self.preset), [f"--output_dir={self.run_dir}", f"--seed={self.seed}", *self.overrides])
+        cfg.strategy = strategy_from_spec(self.strategy, cfg.strategy)
+        return cfg
+
+    def config(self) -> dict:
+        """What the job's results depend on: its run config (encoded, without the fields of where and how fast it
+        runs, `NOT_RESULTS`) and its re-evaluation's episode count."""
+        from lerobot_dagger.loop import encode_config
+
+        encoded = encode_config(self.run_config())
+        for dotted in NOT_RESULTS:
+            *parents, leaf = dotted.split(".")
+            node = encoded
+            for key in parents:
+                node = node.get(key, {})
+            node.pop(leaf, None)
+        return {"run": encoded, "reeval_episodes": self.reeval_episodes}
 
 
 def load_study(path: Path) -> StudyConfig:
@@ -173,12 +207,16 @@ def load_study(path: Path) -> StudyConfig:
         return draccus.parse(StudyConfig, config_path=path, args=[])
 
 
+def records_dir(study: StudyConfig) -> Path:
+    return Path(study.records_dir) if study.records_dir else Path(study.output_dir) / "records"
+
+
 def study_jobs(study: StudyConfig) -> tuple[list[Job], list[Job]]:
     """The shared round-0 jobs (one per task and seed, where an arm uses it) and every (task, arm, seed) job, in
     that order; an arm's job starts from its task and seed's round 0 when its overrides leave round 0 alone."""
     from lerobot_dagger.loop import ROUND0_MAY_DIFFER, config_changes, encode_config, load_config
 
-    out = Path(study.output_dir)
+    out, records = Path(study.output_dir), records_dir(study)
     round0_jobs, jobs = [], []
     for task, preset in study.tasks.items():
         shared = (*study.overrides, "--rounds=0")
@@ -187,31 +225,58 @@ def study_jobs(study: StudyConfig) -> tuple[list[Job], list[Job]]:
             Path(preset), [*study.overrides, *overrides])), ROUND0_MAY_DIFFER)
             for overrides in {tuple(arm.overrides) for arm in study.arms}}  # one parse per distinct override list
         sharing = {arm.name for arm in study.arms if same[tuple(arm.overrides)]}
-        round0 = {seed: str(out / "runs" / task / ROUND0 / f"seed{seed}") for seed in study.seeds}
+        round0 = {seed: out / "runs" / task / ROUND0 / f"seed{seed}" for seed in study.seeds}
         if sharing:
-            round0_jobs += [Job(task, preset, ROUND0, "bc", shared, seed, round0[seed], study.reeval_episodes,
-                                study.reeval_envs, study.threads) for seed in study.seeds]
+            round0_jobs += [Job(task, preset, ROUND0, "bc", shared, seed, str(round0[seed]), study.reeval_episodes,
+                                study.reeval_envs, study.threads, str(round0[seed] / "job.json"))
+                            for seed in study.seeds]
         jobs += [Job(task, preset, arm.name, arm.strategy, (*study.overrides, *arm.overrides), seed,
                      str(out / "runs" / task / arm.name / f"seed{seed}"), study.reeval_episodes, study.reeval_envs,
-                     study.threads, round0[seed] if arm.name in sharing else None)
+                     study.threads, str(records / task / arm.name / f"seed{seed}.json"),
+                     str(round0[seed]) if arm.name in sharing else None)
                  for arm in study.arms for seed in study.seeds]
     return round0_jobs, jobs
 
 
+def record_status(job: Job) -> tuple[str, str]:
+    """("missing" | "stale" | "done", why): whether `job.record` holds this job's results as configured today."""
+    from lerobot_dagger.loop import config_changes
+
+    path = Path(job.record)
+    if not path.exists():
+        return "missing", f"no record at {path}"
+    record = json.loads(path.read_text())
+    changes = config_changes(record["config"], job.config(), may_change=())
+    if changes:
+        return "stale", f"{path} was made with another config: " + "; ".join(changes)
+    return "done", str(path)
+
+
+def versions() -> dict:
+    """What a record ran with: the repository's commit (None outside a git checkout), LeRobot's and torch's."""
+    from importlib.metadata import version
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                                cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = None
+    return {"commit": commit, "lerobot": version("lerobot"), "torch": version("torch")}
+
+
 def run_job(job: Job) -> list[dict]:
-    """Run (or resume) the job's loop, re-evaluate each round's checkpoint; its CSV rows. Writes `job.json` last."""
+    """Run (or resume) the job's loop, re-evaluate each round's checkpoint; its CSV rows. Writes its record last."""
     import torch
 
     from lerobot_dagger.config import EvalSettings
-    from lerobot_dagger.loop import load_config, run
+    from lerobot_dagger.loop import run
+    from lerobot_dagger.provenance import atomic_write_bytes
     from lerobot_dagger.reevaluation import reevaluate_run
-    from lerobot_dagger.strategies import strategy_from_spec
 
     torch.set_num_threads(job.threads)
     out = Path(job.run_dir)
     t0 = time.perf_counter()
-    cfg = load_config(Path(job.preset), [f"--output_dir={out}", f"--seed={job.seed}", *job.overrides])
-    cfg.strategy = strategy_from_spec(job.strategy, cfg.strategy)
+    cfg = job.run_config()
     cfg.resume = out.exists()
     if job.round0_from is not None and not cfg.resume:
         cfg.round0_from = Path(job.round0_from)
@@ -227,8 +292,11 @@ def run_job(job: Job) -> list[dict]:
                      "expert_cost": round(m["cumulative_expert_cost"], 3), **totals,
                      **{k: m[k] for k in ("success_rate", "success_ci_low", "success_ci_high", "n_eval_episodes")},
                      "checkpoint": m["checkpoint"]})
-    job.done_file.write_text(json.dumps({"job": asdict(job), "rows": rows,
-                                         "seconds": round(time.perf_counter() - t0, 1)}, indent=1))
+    record = Path(job.record)
+    record.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(record, json.dumps({"job": asdict(job), "rows": rows,
+                                           "seconds": round(time.perf_counter() - t0, 1), "versions": versions(),
+                                           "config": job.config()}, indent=1).encode())
     return rows
 
 
@@ -251,30 +319,56 @@ def make_executor(study: StudyConfig):
     return executor
 
 
-def run_study(study: StudyConfig) -> list[dict]:
-    """Every job's rows: finished jobs read back from disk, the others run through the executor."""
+def select_jobs(jobs: list[Job], tasks=None, arms=None, seeds=None) -> list[Job]:
+    """The jobs of the named tasks, arms and seeds (None: all); a name the study does not have is refused."""
+    from lerobot_dagger.errors import ConfigError
+
+    for name, wanted, have in (("--tasks", tasks, {j.task for j in jobs}), ("--arms", arms, {j.arm for j in jobs}),
+                               ("--seeds", seeds, {j.seed for j in jobs})):
+        unknown = sorted(set(wanted or ()) - have)
+        if unknown:
+            raise ConfigError(f"{name} {unknown} not in the study; expected some of {sorted(have)}")
+    return [j for j in jobs if (tasks is None or j.task in tasks) and (arms is None or j.arm in arms)
+            and (seeds is None or j.seed in seeds)]
+
+
+def run_study(study: StudyConfig, selected: list[Job] | None = None) -> tuple[list[dict], list[Job]]:
+    """Run the `selected` jobs (default: all) that have no up-to-date record, and the shared round-0 jobs they
+    start from; (every up-to-date record's rows, the study's jobs without one)."""
     import cloudpickle
     import submitit
 
     # The job function travels by value: this script is not an importable module where the job runs.
     cloudpickle.register_pickle_by_value(sys.modules[run_job.__module__])
     round0_jobs, jobs = study_jobs(study)
+    selected = jobs if selected is None else selected
+    status = {job.record: record_status(job) for job in jobs}
+    todo = [job for job in selected if status[job.record][0] != "done"]
+    for job in todo:
+        if status[job.record][0] == "stale":
+            print(f"study: rerunning {job.task} / {job.arm} / seed {job.seed}: {status[job.record][1]}", flush=True)
+    needed = {job.round0_from for job in todo}
     executor = make_executor(study)
     # Two phases: every arm job that starts from a shared round 0 needs it finished.
-    for phase, phase_jobs in (("shared round 0", round0_jobs), ("arm", jobs)):
-        todo = [job for job in phase_jobs if not job.done_file.exists()]
-        print(f"study: {len(phase_jobs)} {phase} jobs, {len(phase_jobs) - len(todo)} finished on disk, {len(todo)} "
-              f"to run ({study.executor} executor, {study.parallel} at once)", flush=True)
+    for phase, phase_jobs, pending in (
+            ("shared round 0", [j for j in round0_jobs if j.run_dir in needed],
+             [j for j in round0_jobs if j.run_dir in needed and not Path(j.record).exists()]),
+            ("arm", selected, todo)):
+        print(f"study: {len(phase_jobs)} {phase} jobs, {len(phase_jobs) - len(pending)} finished on disk, "
+              f"{len(pending)} to run ({study.executor} executor, {study.parallel} at once)", flush=True)
         if isinstance(executor, submitit.AutoExecutor):
-            for future in executor.map_array(run_job, todo) if todo else []:
+            for future in executor.map_array(run_job, pending) if pending else []:
                 future.result()
             continue
-        for start in range(0, len(todo), study.parallel):
-            wave = [executor.submit(run_job, job) for job in todo[start:start + study.parallel]]
-            for job, future in zip(todo[start:start + study.parallel], wave):
+        for start in range(0, len(pending), study.parallel):
+            wave = [executor.submit(run_job, job) for job in pending[start:start + study.parallel]]
+            for job, future in zip(pending[start:start + study.parallel], wave):
                 future.result()
                 print(f"done: {job.task} / {job.arm} / seed {job.seed}", flush=True)
-    return [row for job in jobs for row in json.loads(job.done_file.read_text())["rows"]]
+    done = {job.record for job in jobs if record_status(job)[0] == "done"}
+    records = [json.loads(Path(job.record).read_text()) for job in jobs if job.record in done]
+    rows = [row | {"job_seconds": record["seconds"]} for record in records for row in record["rows"]]
+    return rows, [job for job in jobs if job.record not in done]
 
 
 def write_csv(rows: list[dict], path: Path) -> Path:
@@ -288,7 +382,7 @@ def write_csv(rows: list[dict], path: Path) -> Path:
 def read_csv(path: Path) -> list[dict]:
     """The rows of `write_csv`, with its numbers as numbers."""
     ints = {"seed", "round", "expert_labels", "expert_steps", "context_switches", "interventions", "n_eval_episodes"}
-    floats = {"expert_cost", "success_rate", "success_ci_low", "success_ci_high"}
+    floats = {"expert_cost", "success_rate", "success_ci_low", "success_ci_high", "job_seconds"}
     with path.open() as f:
         return [{k: int(v) if k in ints else float(v) if k in floats else v for k, v in row.items()}
                 for row in csv.DictReader(f)]
@@ -336,20 +430,32 @@ def plot_study(rows: list[dict], out: Path) -> list[Path]:
     return written
 
 
-def study_table(rows: list[dict]) -> str:
-    """The Markdown table of the rows: per task, arm and round the means over seeds and each seed's success."""
-    lines = ["| task | arm | round | expert labels | expert cost | context switches | success per seed (%) | mean |",
-             "|---|---|---|---|---|---|---|---|"]
+def study_table(rows: list[dict], expected: list[tuple[str, str, int]] | None = None) -> str:
+    """The Markdown table of the rows: per task, arm and round the means over seeds and each seed's success; then
+    the jobs' wall times and, of the `expected` (task, arm, seed) jobs, those without rows."""
+    lines = ["| task | arm | round | seeds | expert labels | expert cost | context switches | success per seed (%) "
+             "| mean |", "|---|---|---|---|---|---|---|---|---|"]
     for (task, arm), rounds in _by_round(rows).items():
         for k in sorted(rounds):
             seeds = sorted(rounds[k], key=lambda r: r["seed"])
             mean = {c: sum(r[c] for r in seeds) / len(seeds)
                     for c in ("expert_labels", "expert_cost", "context_switches", "success_rate")}
             per_seed = " / ".join(f"{100 * r['success_rate']:.1f}" for r in seeds)
-            lines.append(f"| {task} | {arm} | {k} | {mean['expert_labels']:.0f} | {mean['expert_cost']:.0f} | "
-                         f"{mean['context_switches']:.0f} | {per_seed} | **{100 * mean['success_rate']:.1f}** |")
+            lines.append(f"| {task} | {arm} | {k} | {', '.join(str(r['seed']) for r in seeds)} | "
+                         f"{mean['expert_labels']:.0f} | {mean['expert_cost']:.0f} | {mean['context_switches']:.0f} | "
+                         f"{per_seed} | **{100 * mean['success_rate']:.1f}** |")
     episodes = sorted({r["n_eval_episodes"] for r in rows})
-    return "\n".join(lines) + f"\n\nSuccess on {episodes} held-out seeds per checkpoint, seeds in increasing order.\n"
+    jobs = {(r["task"], r["arm"], r["seed"]): r["job_seconds"] for r in rows}
+    notes = [f"Success on {episodes} held-out seeds per checkpoint, seeds in increasing order."]
+    if jobs:
+        walls = sorted(jobs.values())
+        notes.append(f"{len(jobs)} jobs, {sum(walls) / 3600:.1f} h of job wall time in all, one job "
+                     f"{walls[0] / 60:.0f}-{walls[-1] / 60:.0f} min (median {walls[len(walls) // 2] / 60:.0f}).")
+    missing = [job for job in expected or () if job not in jobs]
+    if missing:
+        notes.append(f"Partial: {len(missing)} of the study's {len(expected)} jobs have no results yet: "
+                     + ", ".join(f"{t} / {a} / seed {s}" for t, a, s in missing) + ".")
+    return "\n".join(lines) + "\n\n" + "\n".join(notes) + "\n"
 
 
 def update_readme(readme: Path, table: str) -> None:
@@ -365,22 +471,28 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", type=Path, required=True, help="the study config (YAML)")
     ap.add_argument("--readme", type=Path, default=None, help="write the table into this file's study-table block")
+    ap.add_argument("--tasks", nargs="+", default=None, help="run only these tasks' jobs (outputs: every record)")
+    ap.add_argument("--arms", nargs="+", default=None, help="run only these arms' jobs")
+    ap.add_argument("--seeds", nargs="+", type=int, default=None, help="run only these seeds' jobs")
     args = ap.parse_args(argv)
     study = load_study(args.config)
     study.validate()
+    selected = select_jobs(study_jobs(study)[1], args.tasks, args.arms, args.seeds)
     out = Path(study.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    rows = run_study(study)
+    rows, missing = run_study(study, selected)
     csv_path = write_csv(rows, out / "study.csv")
     rows = read_csv(csv_path)  # plots and table from the file's rows, exactly
     pngs = plot_study(rows, out)
-    table = study_table(rows)
+    table = study_table(rows, expected=[(t, a, s) for t in study.tasks for a in (arm.name for arm in study.arms)
+                                        for s in study.seeds])
     (out / "study.md").write_text(table)
     if args.readme:
         update_readme(args.readme, table)
     print(table)
-    print(f"study: {csv_path}, {', '.join(map(str, pngs))}, {out / 'study.md'} ({time.perf_counter() - t0:.0f} s)")
+    print(f"study: {csv_path}, {', '.join(map(str, pngs))}, {out / 'study.md'} ({time.perf_counter() - t0:.0f} s; "
+          f"{len(missing)} jobs without results)")
     return 0
 
 

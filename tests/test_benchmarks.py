@@ -189,10 +189,12 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
     import subprocess
     import time
 
+    from lerobot_dagger.errors import ConfigError
+
     config = _tiny_study(tmp_path)
     command = [sys.executable, str(BENCHMARKS / "study.py"), "--config", str(config)]
     proc = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    first = tmp_path / "study/runs/transfer_cube/bc/seed4/job.json"
+    first = tmp_path / "study/records/transfer_cube/bc/seed4.json"
     deadline = time.monotonic() + 240
     while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.5)
@@ -221,6 +223,28 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
     assert table == study.study_table(rows) and table in readme.read_text() and "old" not in readme.read_text()
     assert readme.read_text().startswith("intro\n") and readme.read_text().endswith("rest\n")
     assert (tmp_path / "study/study_transfer_cube.png").stat().st_size > 0
+    assert all(r["job_seconds"] > 0 for r in rows) and "Partial" not in table
+
+    # Another machine with the records alone (no runs): nothing runs, not even the shared round 0; the same rows.
+    elsewhere = dict(json.loads(config.read_text()), output_dir=str(tmp_path / "elsewhere"),
+                     records_dir=str(tmp_path / "study/records"))
+    config.write_text(json.dumps(elsewhere))
+    again = subprocess.run(command, capture_output=True, text=True, timeout=400)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "0 shared round 0 jobs" in again.stdout and "2 finished on disk, 0 to run" in again.stdout
+    assert study.read_csv(tmp_path / "elsewhere/study.csv") == rows and not (tmp_path / "elsewhere/runs").exists()
+    # A record made with another config is stale (the changed field named); the others stay done.
+    changed = dict(elsewhere, arms=[elsewhere["arms"][0], {"name": "hg", "strategy": "hg_dagger:threshold=0.3,"
+                                                                                        "min_takeover_steps=2"}])
+    config.write_text(json.dumps(changed))
+    _, jobs = study.study_jobs(study.load_study(config))
+    status = [study.record_status(job) for job in jobs]
+    assert status[0][0] == "done" and status[1][0] == "stale" and "strategy.threshold: 0.2 → 0.3" in status[1][1]
+    with pytest.raises(ConfigError, match=r"--arms \['dagger'\] not in the study; expected some of \['bc', 'hg'\]"):
+        study.select_jobs(jobs, arms=["dagger"])
+    assert study.select_jobs(jobs, arms=["hg"], seeds=[4]) == [jobs[1]]
+    partial = study.study_table(rows[:2], expected=[("transfer_cube", "bc", 4), ("transfer_cube", "hg", 4)])
+    assert partial.endswith("Partial: 1 of the study's 2 jobs have no results yet: transfer_cube / hg / seed 4.\n")
 
 
 def test_execution_horizon_evaluates_one_checkpoint_under_each_horizon(tmp_path):
