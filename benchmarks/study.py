@@ -319,6 +319,27 @@ def make_executor(study: StudyConfig):
     return executor
 
 
+def run_rolling(executor, jobs: list[Job], parallel: int, poll_s: float = 5.0) -> None:
+    """Run `jobs` through a local or debug `executor` with `parallel` in flight, the next submitted as soon as one
+    finishes (a job's failure raises here, after the others in flight finish)."""
+    queue, running, failed = list(jobs), [], None
+    while queue or running:
+        while queue and len(running) < parallel and failed is None:
+            job = queue.pop(0)
+            running.append((job, executor.submit(run_job, job)))
+        for job, future in [(j, f) for j, f in running if f.done()]:
+            running.remove((job, future))
+            try:
+                future.result()
+                print(f"done: {job.task} / {job.arm} / seed {job.seed}", flush=True)
+            except Exception as error:  # noqa: BLE001 - re-raised once the jobs in flight are done
+                failed = failed or error
+        if failed is not None and not running:
+            raise failed
+        if running:
+            time.sleep(poll_s)
+
+
 def select_jobs(jobs: list[Job], tasks=None, arms=None, seeds=None) -> list[Job]:
     """The jobs of the named tasks, arms and seeds (None: all); a name the study does not have is refused."""
     from lerobot_dagger.errors import ConfigError
@@ -360,11 +381,7 @@ def run_study(study: StudyConfig, selected: list[Job] | None = None) -> tuple[li
             for future in executor.map_array(run_job, pending) if pending else []:
                 future.result()
             continue
-        for start in range(0, len(pending), study.parallel):
-            wave = [executor.submit(run_job, job) for job in pending[start:start + study.parallel]]
-            for job, future in zip(pending[start:start + study.parallel], wave):
-                future.result()
-                print(f"done: {job.task} / {job.arm} / seed {job.seed}", flush=True)
+        run_rolling(executor, pending, study.parallel)
     done = {job.record for job in jobs if record_status(job)[0] == "done"}
     records = [json.loads(Path(job.record).read_text()) for job in jobs if job.record in done]
     rows = [row | {"job_seconds": record["seconds"]} for record in records for row in record["rows"]]
