@@ -190,14 +190,34 @@ class Job:
         runs, `NOT_RESULTS`) and its re-evaluation's episode count."""
         from lerobot_dagger.loop import encode_config
 
-        encoded = encode_config(self.run_config())
-        for dotted in NOT_RESULTS:
-            *parents, leaf = dotted.split(".")
-            node = encoded
-            for key in parents:
-                node = node.get(key, {})
-            node.pop(leaf, None)
-        return {"run": encoded, "reeval_episodes": self.reeval_episodes}
+        return {"run": results_fields(encode_config(self.run_config())), "reeval_episodes": self.reeval_episodes}
+
+
+def results_fields(encoded: dict) -> dict:
+    """An encoded run config without its `NOT_RESULTS` fields (a copy)."""
+    encoded = json.loads(json.dumps(encoded))
+    for dotted in NOT_RESULTS:
+        *parents, leaf = dotted.split(".")
+        node = encoded
+        for key in parents:
+            node = node.get(key, {})
+        node.pop(leaf, None)
+    return encoded
+
+
+def as_read_today(config: dict) -> dict:
+    """A record's `config` as this version reads it: run-config fields added since it was written take their
+    defaults (which keep the old behaviour), so they are no change; one this version cannot decode (a field since
+    removed) is compared as written."""
+    import draccus
+
+    from lerobot_dagger.loop import RunConfig, encode_config
+
+    try:
+        run = results_fields(encode_config(draccus.decode(RunConfig, config["run"])))
+    except draccus.utils.DraccusException:
+        run = config["run"]
+    return config | {"run": run}
 
 
 def load_study(path: Path) -> StudyConfig:
@@ -246,7 +266,7 @@ def record_status(job: Job) -> tuple[str, str]:
     if not path.exists():
         return "missing", f"no record at {path}"
     record = json.loads(path.read_text())
-    changes = config_changes(record["config"], job.config(), may_change=())
+    changes = config_changes(as_read_today(record["config"]), job.config(), may_change=())
     if changes:
         return "stale", f"{path} was made with another config: " + "; ".join(changes)
     return "done", str(path)

@@ -238,6 +238,9 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
                                                                                         "min_takeover_steps=2"}])
     config.write_text(json.dumps(changed))
     _, jobs = study.study_jobs(study.load_study(config))
+    record = json.loads(first.read_text())
+    del record["config"]["run"]["cost"]  # as if written before the cost model existed: its defaults are no change
+    first.write_text(json.dumps(record))
     status = [study.record_status(job) for job in jobs]
     assert status[0][0] == "done" and status[1][0] == "stale" and "strategy.threshold: 0.2 → 0.3" in status[1][1]
     with pytest.raises(ConfigError, match=r"--arms \['dagger'\] not in the study; expected some of \['bc', 'hg'\]"):
