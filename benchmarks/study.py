@@ -360,6 +360,34 @@ def run_rolling(executor, jobs: list[Job], parallel: int, poll_s: float = 5.0) -
             time.sleep(poll_s)
 
 
+def run_phase(executor, study: StudyConfig, phase: str, phase_jobs: list[Job], pending: list[Job]) -> None:
+    import submitit
+
+    print(f"study: {len(phase_jobs)} {phase} jobs, {len(phase_jobs) - len(pending)} finished on disk, "
+          f"{len(pending)} to run ({study.executor} executor, {study.parallel} at once)", flush=True)
+    if isinstance(executor, submitit.AutoExecutor):
+        for future in executor.map_array(run_job, pending) if pending else []:
+            future.result()
+    else:
+        run_rolling(executor, pending, study.parallel)
+
+
+def check_round0(shared: Job, recorded: list[Job]) -> None:
+    """Refuse a shared round 0 (made here, e.g. on another machine than the records) whose labels or held-out
+    success differ from the round 0 of the `recorded` arm jobs that started from it: the arms would not share one."""
+    from lerobot_dagger.errors import ConfigError
+
+    made = json.loads(Path(shared.record).read_text())["rows"][0]
+    for job in recorded:
+        kept = json.loads(Path(job.record).read_text())["rows"][0]
+        if (kept["expert_labels"], kept["success_rate"]) != (made["expert_labels"], made["success_rate"]):
+            raise ConfigError(
+                f"the shared round 0 at {shared.run_dir} ({made['expert_labels']} labels, success "
+                f"{made['success_rate']}) is not the round 0 of the record {job.record} ({kept['expert_labels']} "
+                f"labels, success {kept['success_rate']}): a study's arms share one round 0, so rerun that record's "
+                f"job too (delete it) or make round 0 where the records were made")
+
+
 def select_jobs(jobs: list[Job], tasks=None, arms=None, seeds=None) -> list[Job]:
     """The jobs of the named tasks, arms and seeds (None: all); a name the study does not have is refused."""
     from lerobot_dagger.errors import ConfigError
@@ -377,7 +405,6 @@ def run_study(study: StudyConfig, selected: list[Job] | None = None) -> tuple[li
     """Run the `selected` jobs (default: all) that have no up-to-date record, and the shared round-0 jobs they
     start from; (every up-to-date record's rows, the study's jobs without one)."""
     import cloudpickle
-    import submitit
 
     # The job function travels by value: this script is not an importable module where the job runs.
     cloudpickle.register_pickle_by_value(sys.modules[run_job.__module__])
@@ -388,20 +415,14 @@ def run_study(study: StudyConfig, selected: list[Job] | None = None) -> tuple[li
     for job in todo:
         if status[job.record][0] == "stale":
             print(f"study: rerunning {job.task} / {job.arm} / seed {job.seed}: {status[job.record][1]}", flush=True)
-    needed = {job.round0_from for job in todo}
+    needed = [j for j in round0_jobs if j.run_dir in {job.round0_from for job in todo}]
     executor = make_executor(study)
     # Two phases: every arm job that starts from a shared round 0 needs it finished.
-    for phase, phase_jobs, pending in (
-            ("shared round 0", [j for j in round0_jobs if j.run_dir in needed],
-             [j for j in round0_jobs if j.run_dir in needed and not Path(j.record).exists()]),
-            ("arm", selected, todo)):
-        print(f"study: {len(phase_jobs)} {phase} jobs, {len(phase_jobs) - len(pending)} finished on disk, "
-              f"{len(pending)} to run ({study.executor} executor, {study.parallel} at once)", flush=True)
-        if isinstance(executor, submitit.AutoExecutor):
-            for future in executor.map_array(run_job, pending) if pending else []:
-                future.result()
-            continue
-        run_rolling(executor, pending, study.parallel)
+    run_phase(executor, study, "shared round 0", needed, [j for j in needed if not Path(j.record).exists()])
+    for shared in needed:
+        check_round0(shared, [job for job in jobs if job.round0_from == shared.run_dir
+                              and status[job.record][0] == "done"])
+    run_phase(executor, study, "arm", selected, todo)
     done = {job.record for job in jobs if record_status(job)[0] == "done"}
     records = [json.loads(Path(job.record).read_text()) for job in jobs if job.record in done]
     rows = [row | {"job_seconds": record["seconds"]} for record in records for row in record["rows"]]

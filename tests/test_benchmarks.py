@@ -3,6 +3,7 @@ claim (rows, plot)."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import subprocess
@@ -177,6 +178,27 @@ def test_study_config_refuses_unknown_tasks_strategies_and_mismatched_presets(tm
         with pytest.raises(ConfigError, match=message):
             study.load_study(path).validate()
         assert not (tmp_path / "study").exists()  # refused before anything is written
+
+
+def test_study_refuses_a_shared_round0_unlike_the_one_its_records_started_from(tmp_path):
+    """A round 0 made again (on another machine, with other library versions) must be the records' round 0: same
+    labels and held-out success, else the arms run from it would not share one with the recorded arms."""
+    from lerobot_dagger.errors import ConfigError
+
+    study = _script("study")
+    _, jobs = study.study_jobs(study.load_study(_tiny_study(tmp_path)))
+    shared = tmp_path / "round0.json"
+    row = {"round": 0, "expert_labels": 120, "success_rate": 0.5}
+    shared.write_text(json.dumps({"rows": [row]}))
+    recorded = Path(jobs[0].record)
+    recorded.parent.mkdir(parents=True)
+    recorded.write_text(json.dumps({"rows": [row, row | {"round": 1, "expert_labels": 150}]}))
+    round0 = dataclasses.replace(jobs[0], arm="round0", record=str(shared))
+    study.check_round0(round0, [jobs[0]])  # the same round 0: accepted
+    shared.write_text(json.dumps({"rows": [row | {"success_rate": 0.55}]}))
+    with pytest.raises(ConfigError, match=r"\(120 labels, success 0.55\) is not the round 0 of the record .*seed4.json "
+                                          r"\(120 labels, success 0.5\)"):
+        study.check_round0(round0, [jobs[0]])
 
 
 def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_finished_jobs(tmp_path):
