@@ -17,12 +17,12 @@ What it does (nothing else):
      again, a record made with another config (a preset or strategy changed since) is stale and its job runs again
      (the changed fields printed); an unfinished job continues its run (`--resume=true`) and re-uses the
      evaluations already cached;
-  4. runs the jobs selected with `--tasks` / `--arms` / `--seeds` (default: all), and the shared round-0 jobs those
-     need, then writes from every record found (a partial study says which jobs it lacks): `<out>/study.csv` (a row
-     per checkpoint), `<out>/study_<task>.png` (success against cumulative expert labels, expert cost and context
-     switches; one line per arm, the mean over seeds with a band from the lowest to the highest seed) and
-     `<out>/study.md` (the table, generated from the same rows); with `--readme FILE` the table replaces what
-     stands between `<!-- study-table:start -->` and `<!-- study-table:end -->` there.
+  4. runs the jobs selected with `--tasks` / `--arms` / `--seeds` (default: all; none with `--report-only`), and
+     the shared round-0 jobs those need, then writes from every record found (a partial study says which jobs it
+     lacks): `<out>/study.csv` (a row per checkpoint), `<out>/study_<task>.png` (success against cumulative expert
+     labels, expert cost and context switches; one line per arm, the mean over seeds with a band from the lowest
+     to the highest seed) and `<out>/study.md` (the table, generated from the same rows); with `--readme FILE` the
+     table replaces what stands between `<!-- study-table:start -->` and `<!-- study-table:end -->` there.
 
 Why submitit: the same `submit` / `result` calls run a job as a local process, in this process or as a SLURM job
 (one `AutoExecutor`, arrays with a parallelism limit), with the job's output and pickled result in a folder on
@@ -30,7 +30,7 @@ disk; Ray would need a running cluster and its own scheduler for what is here a 
 
 Usage:
     MUJOCO_GL=egl HF_HUB_OFFLINE=1 python benchmarks/study.py --config configs/study.yaml [--readme README.md] \
-        [--tasks transfer_cube] [--arms bc hg_dagger] [--seeds 0]
+        [--tasks transfer_cube] [--arms bc hg_dagger] [--seeds 0] [--report-only]
 """
 
 from __future__ import annotations
@@ -532,10 +532,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tasks", nargs="+", default=None, help="run only these tasks' jobs (outputs: every record)")
     ap.add_argument("--arms", nargs="+", default=None, help="run only these arms' jobs")
     ap.add_argument("--seeds", nargs="+", type=int, default=None, help="run only these seeds' jobs")
+    ap.add_argument("--report-only", action="store_true", help="run nothing: the outputs from the records there are")
     args = ap.parse_args(argv)
     study = load_study(args.config)
     study.validate()
-    selected = select_jobs(study_jobs(study)[1], args.tasks, args.arms, args.seeds)
+    selected = [] if args.report_only else select_jobs(study_jobs(study)[1], args.tasks, args.arms, args.seeds)
     out = Path(study.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

@@ -251,6 +251,9 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
     elsewhere = dict(json.loads(config.read_text()), output_dir=str(tmp_path / "elsewhere"),
                      records_dir=str(tmp_path / "study/records"))
     config.write_text(json.dumps(elsewhere))
+    again = subprocess.run([*command, "--report-only"], capture_output=True, text=True, timeout=400)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "0 shared round 0 jobs" in again.stdout and "0 arm jobs" in again.stdout  # --report-only: nothing selected
     again = subprocess.run(command, capture_output=True, text=True, timeout=400)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "0 shared round 0 jobs" in again.stdout and "2 finished on disk, 0 to run" in again.stdout
