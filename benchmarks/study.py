@@ -11,7 +11,7 @@ What it does (nothing else):
      strategy, so a first wave of jobs makes it once per (task, seed) in `<out>/runs/<task>/round0/seed<S>`
      (re-evaluated there too) and every arm whose overrides leave round 0 alone (`loop.ROUND0_MAY_DIFFER`) starts
      from a copy of it (`round0_from`); an arm whose overrides change it runs its own;
-  3. keeps a record of every finished job in `records_dir` (`<task>/<arm>/seed<S>.json`: its CSV rows, wall time,
+  3. keeps a record of every finished job in `results_dir` (`<task>/<arm>/seed<S>.json`: its CSV rows, wall time,
      the versions it ran with and the job's resolved run config; small files, meant to be committed, so that the
      study accumulates across machines and sessions): a job whose record matches its config today is not run
      again, a record made with another config (a preset or strategy changed since) is stale and its job runs again
@@ -19,10 +19,11 @@ What it does (nothing else):
      evaluations already cached;
   4. runs the jobs selected with `--tasks` / `--arms` / `--seeds` (default: all; none with `--report-only`), and
      the shared round-0 jobs those need, then writes from every record found (a partial study says which jobs it
-     lacks): `<out>/study.csv` (a row per checkpoint), `<out>/study_<task>.png` (success against cumulative expert
-     labels, expert cost and context switches; one line per arm, the mean over seeds with a band from the lowest
-     to the highest seed) and `<out>/study.md` (the table, generated from the same rows); with `--readme FILE` the
-     table replaces what stands between `<!-- study-table:start -->` and `<!-- study-table:end -->` there.
+     lacks), into `results_dir` beside them: `study.csv` (a row per checkpoint), `study_<task>.png` (success against
+     cumulative expert labels, expert cost and context switches; one line per arm, the mean over seeds with a band
+     from the lowest to the highest seed) and `study.md` (the table, generated from the same rows); with
+     `--readme FILE` the table replaces what stands between `<!-- study-table:start -->` and
+     `<!-- study-table:end -->` there.
 
 Why submitit: the same `submit` / `result` calls run a job as a local process, in this process or as a SLURM job
 (one `AutoExecutor`, arrays with a parallelism limit), with the job's output and pickled result in a folder on
@@ -95,8 +96,9 @@ class StudyConfig:
 
     # Folder of the study's runs, job logs and outputs.
     output_dir: str = "outputs/study"
-    # Folder of the finished jobs' records (`<task>/<arm>/seed<S>.json`); empty: `<output_dir>/records`.
-    records_dir: str = ""
+    # Folder of the finished jobs' records (`<task>/<arm>/seed<S>.json`) and of the outputs made from them (CSV,
+    # plots, table); empty: `<output_dir>/results`.
+    results_dir: str = ""
     # Task → its preset (a `lerobot-dagger run` YAML config of that task).
     tasks: dict[str, str] = field(default_factory=dict)
     # The strategies compared on every task.
@@ -227,8 +229,8 @@ def load_study(path: Path) -> StudyConfig:
         return draccus.parse(StudyConfig, config_path=path, args=[])
 
 
-def records_dir(study: StudyConfig) -> Path:
-    return Path(study.records_dir) if study.records_dir else Path(study.output_dir) / "records"
+def results_dir(study: StudyConfig) -> Path:
+    return Path(study.results_dir) if study.results_dir else Path(study.output_dir) / "results"
 
 
 def study_jobs(study: StudyConfig) -> tuple[list[Job], list[Job]]:
@@ -236,7 +238,7 @@ def study_jobs(study: StudyConfig) -> tuple[list[Job], list[Job]]:
     that order; an arm's job starts from its task and seed's round 0 when its overrides leave round 0 alone."""
     from lerobot_dagger.loop import ROUND0_MAY_DIFFER, config_changes, encode_config, load_config
 
-    out, records = Path(study.output_dir), records_dir(study)
+    out, records = Path(study.output_dir), results_dir(study)
     round0_jobs, jobs = [], []
     for task, preset in study.tasks.items():
         shared = (*study.overrides, "--rounds=0")
@@ -537,7 +539,7 @@ def main(argv: list[str] | None = None) -> int:
     study = load_study(args.config)
     study.validate()
     selected = [] if args.report_only else select_jobs(study_jobs(study)[1], args.tasks, args.arms, args.seeds)
-    out = Path(study.output_dir)
+    out = results_dir(study)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     rows, missing = run_study(study, selected)

@@ -2,8 +2,9 @@
 # from the task's CPU preset, in the low-data regime (10 demos, then 4 rounds of 10 episodes), every checkpoint
 # re-evaluated on the same 200 held-out seeds. 2 tasks x 13 arms x 3 seeds = 78 jobs.
 output_dir: outputs/study
-# finished jobs' records, committed: the study accumulates across machines and sessions
-records_dir: benchmarks/results/study
+# finished jobs' records and the CSV, plots and table made from them, committed: the study accumulates across
+# machines and sessions
+results_dir: benchmarks/results/study
 tasks:
   transfer_cube: configs/transfer_cube_cpu.yaml
   insertion: configs/insertion_cpu.yaml

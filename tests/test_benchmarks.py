@@ -216,7 +216,7 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
     config = _tiny_study(tmp_path)
     command = [sys.executable, str(BENCHMARKS / "study.py"), "--config", str(config)]
     proc = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    first = tmp_path / "study/records/transfer_cube/bc/seed4.json"
+    first = tmp_path / "study/results/transfer_cube/bc/seed4.json"
     deadline = time.monotonic() + 240
     while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.5)
@@ -232,7 +232,7 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
     assert "1 finished on disk, 1 to run" in resumed.stdout
     assert first.stat().st_mtime_ns == finished  # not run again
     study = _script("study")
-    rows = study.read_csv(tmp_path / "study/study.csv")
+    rows = study.read_csv(tmp_path / "study/results/study.csv")
     assert [(r["arm"], r["round"]) for r in rows] == [("bc", 0), ("bc", 1), ("hg", 0), ("hg", 1)]
     assert all(r["seed"] == 4 and r["n_eval_episodes"] == 2 for r in rows)
     assert rows[1]["expert_labels"] > rows[0]["expert_labels"] == rows[2]["expert_labels"]  # round 0: the same demos
@@ -241,15 +241,15 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
         (shared / "job.json").read_text())["rows"][0]["success_rate"]  # one round 0, re-evaluated once, copied
     assert json.loads((tmp_path / "study/runs/transfer_cube/hg/seed4/config.json").read_text())["round0_from"] == str(
         shared)
-    table = (tmp_path / "study/study.md").read_text()
+    table = (tmp_path / "study/results/study.md").read_text()
     assert table == study.study_table(rows) and table in readme.read_text() and "old" not in readme.read_text()
     assert readme.read_text().startswith("intro\n") and readme.read_text().endswith("rest\n")
-    assert (tmp_path / "study/study_transfer_cube.png").stat().st_size > 0
+    assert (tmp_path / "study/results/study_transfer_cube.png").stat().st_size > 0
     assert all(r["job_seconds"] > 0 for r in rows) and "Partial" not in table
 
     # Another machine with the records alone (no runs): nothing runs, not even the shared round 0; the same rows.
     elsewhere = dict(json.loads(config.read_text()), output_dir=str(tmp_path / "elsewhere"),
-                     records_dir=str(tmp_path / "study/records"))
+                     results_dir=str(tmp_path / "study/results"))
     config.write_text(json.dumps(elsewhere))
     again = subprocess.run([*command, "--report-only"], capture_output=True, text=True, timeout=400)
     assert again.returncode == 0, again.stderr[-3000:]
@@ -257,7 +257,7 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
     again = subprocess.run(command, capture_output=True, text=True, timeout=400)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "0 shared round 0 jobs" in again.stdout and "2 finished on disk, 0 to run" in again.stdout
-    assert study.read_csv(tmp_path / "elsewhere/study.csv") == rows and not (tmp_path / "elsewhere/runs").exists()
+    assert study.read_csv(tmp_path / "study/results/study.csv") == rows and not (tmp_path / "elsewhere/runs").exists()
     # A record made with another config is stale (the changed field named); the others stay done.
     changed = dict(elsewhere, arms=[elsewhere["arms"][0], {"name": "hg", "strategy": "hg_dagger:threshold=0.3,"
                                                                                         "min_takeover_steps=2"}])
