@@ -491,22 +491,23 @@ def plot_study(rows: list[dict], out: Path) -> list[Path]:
 
 
 def study_table(rows: list[dict], expected: list[tuple[str, str, int]] | None = None) -> str:
-    """The Markdown table of the rows: per task, arm and round the means over seeds and each seed's success; then
-    the jobs' wall times and, of the `expected` (task, arm, seed) jobs, those without rows."""
-    lines = ["| task | arm | round | seeds | expert labels | expert cost | context switches | success per seed (%) "
-             "| mean |", "|---|---|---|---|---|---|---|---|---|"]
+    """The Markdown table of the rows, a line per task and arm: the mean success over seeds of each round, and at
+    the last round the means of the cumulative counts and each seed's success; then the jobs' wall times and, of
+    the `expected` (task, arm, seed) jobs, those without rows."""
+    lines = ["| task | arm | seeds | success by round, mean over seeds (%) | expert labels | expert cost | "
+             "context switches | last round per seed (%) |", "|---|---|---|---|---|---|---|---|"]
     for (task, arm), rounds in _by_round(rows).items():
-        for k in sorted(rounds):
-            seeds = sorted(rounds[k], key=lambda r: r["seed"])
-            mean = {c: sum(r[c] for r in seeds) / len(seeds)
-                    for c in ("expert_labels", "expert_cost", "context_switches", "success_rate")}
-            per_seed = " / ".join(f"{100 * r['success_rate']:.1f}" for r in seeds)
-            lines.append(f"| {task} | {arm} | {k} | {', '.join(str(r['seed']) for r in seeds)} | "
-                         f"{mean['expert_labels']:.0f} | {mean['expert_cost']:.0f} | {mean['context_switches']:.0f} | "
-                         f"{per_seed} | **{100 * mean['success_rate']:.1f}** |")
+        by_round = " → ".join(f"{100 * sum(r['success_rate'] for r in rounds[k]) / len(rounds[k]):.1f}"
+                              for k in sorted(rounds))
+        last = sorted(rounds[max(rounds)], key=lambda r: r["seed"])
+        mean = {c: sum(r[c] for r in last) / len(last) for c in ("expert_labels", "expert_cost", "context_switches")}
+        per_seed = " / ".join(f"{100 * r['success_rate']:.1f}" for r in last)
+        lines.append(f"| {task} | {arm} | {', '.join(str(r['seed']) for r in last)} | {by_round} | "
+                     f"{mean['expert_labels']:.0f} | {mean['expert_cost']:.0f} | {mean['context_switches']:.0f} | "
+                     f"{per_seed} |")
     episodes = sorted({r["n_eval_episodes"] for r in rows})
     jobs = {(r["task"], r["arm"], r["seed"]): r["job_seconds"] for r in rows}
-    notes = [f"Success on {episodes} held-out seeds per checkpoint, seeds in increasing order."]
+    notes = [f"Success on {', '.join(map(str, episodes))} held-out seeds per checkpoint, seeds in increasing order."]
     if jobs:
         walls = sorted(jobs.values())
         notes.append(f"{len(jobs)} jobs, {sum(walls) / 3600:.1f} h of job wall time in all, one job "
@@ -514,8 +515,23 @@ def study_table(rows: list[dict], expected: list[tuple[str, str, int]] | None = 
     missing = [job for job in expected or () if job not in jobs]
     if missing:
         notes.append(f"Partial: {len(missing)} of the study's {len(expected)} jobs have no results yet: "
-                     + ", ".join(f"{t} / {a} / seed {s}" for t, a, s in missing) + ".")
+                     + missing_jobs(missing, expected) + ".")
     return "\n".join(lines) + "\n\n" + "\n".join(notes) + "\n"
+
+
+def missing_jobs(missing: list[tuple[str, str, int]], expected: list[tuple[str, str, int]]) -> str:
+    """`missing` (task, arm, seed) jobs in a phrase, arms grouped by the seeds they lack ("every arm" where all
+    of the task's arms lack them)."""
+    seeds: dict[tuple[str, str], list[int]] = {}
+    for task, arm, seed in missing:
+        seeds.setdefault((task, arm), []).append(seed)
+    groups: dict[tuple[str, tuple[int, ...]], list[str]] = {}
+    for (task, arm), s in seeds.items():
+        groups.setdefault((task, tuple(sorted(s))), []).append(arm)
+    arms = {task: {a for t, a, _ in expected if t == task} for task, _, _ in expected}
+    return "; ".join(f"{task} seed{'s' if len(s) > 1 else ''} {', '.join(map(str, s))} of "
+                     f"{'every arm' if set(group) == arms[task] and len(group) > 1 else ', '.join(group)}"
+                     for (task, s), group in groups.items())
 
 
 def update_readme(readme: Path, table: str) -> None:

@@ -272,7 +272,11 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
         study.select_jobs(jobs, arms=["dagger"])
     assert study.select_jobs(jobs, arms=["hg"], seeds=[4]) == [jobs[1]]
     partial = study.study_table(rows[:2], expected=[("transfer_cube", "bc", 4), ("transfer_cube", "hg", 4)])
-    assert partial.endswith("Partial: 1 of the study's 2 jobs have no results yet: transfer_cube / hg / seed 4.\n")
+    assert partial.endswith("Partial: 1 of the study's 2 jobs have no results yet: transfer_cube seed 4 of hg.\n")
+    everything = [(t, a, s) for t in ("transfer_cube", "insertion") for a in ("bc", "hg") for s in (0, 1, 2)]
+    assert study.missing_jobs([j for j in everything if j[:2] != ("transfer_cube", "bc") or j[2] != 0],
+                              everything) == ("transfer_cube seeds 1, 2 of bc; transfer_cube seeds 0, 1, 2 of hg; "
+                                              "insertion seeds 0, 1, 2 of every arm")
 
 
 def test_execution_horizon_evaluates_one_checkpoint_under_each_horizon(tmp_path):
