@@ -286,6 +286,23 @@ def versions() -> dict:
     return {"commit": commit, "lerobot": version("lerobot"), "torch": version("torch")}
 
 
+def set_aside_other_run(out: Path, cfg) -> None:
+    """Move a run folder made with another config than `cfg` (a stale record's run, which the loop would refuse to
+    resume) to `<out>.stale`, replacing an older one there; a run that `cfg` may resume stays."""
+    import shutil
+
+    from lerobot_dagger.loop import RESUME_MAY_CHANGE, config_changes, encode_config, saved_config
+
+    if not (out / "config.json").exists():
+        return
+    changes = config_changes(saved_config(out / "config.json"), encode_config(cfg), RESUME_MAY_CHANGE)
+    if changes:
+        stale = out.with_name(out.name + ".stale")
+        shutil.rmtree(stale, ignore_errors=True)
+        out.rename(stale)
+        print(f"study: {out} was run with another config ({'; '.join(changes)}); moved to {stale}", flush=True)
+
+
 def run_job(job: Job) -> list[dict]:
     """Run (or resume) the job's loop, re-evaluate each round's checkpoint; its CSV rows. Writes its record last."""
     import torch
@@ -299,6 +316,7 @@ def run_job(job: Job) -> list[dict]:
     out = Path(job.run_dir)
     t0 = time.perf_counter()
     cfg = job.run_config()
+    set_aside_other_run(out, cfg)
     cfg.resume = out.exists()
     if job.round0_from is not None and not cfg.resume:
         cfg.round0_from = Path(job.round0_from)

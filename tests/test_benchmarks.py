@@ -268,6 +268,16 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
     first.write_text(json.dumps(record))
     status = [study.record_status(job) for job in jobs]
     assert status[0][0] == "done" and status[1][0] == "stale" and "strategy.threshold: 0.2 → 0.3" in status[1][1]
+    # Run again where the old run is: it is set aside, the job reruns from the shared round 0, the record is renewed.
+    config.write_text(json.dumps(dict(changed, output_dir=str(tmp_path / "study"))))
+    rerun = subprocess.run([*command, "--arms", "hg"], capture_output=True, text=True, timeout=400)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert "rerunning transfer_cube / hg / seed 4" in rerun.stdout and "1 to run" in rerun.stdout
+    assert (tmp_path / "study/runs/transfer_cube/hg/seed4.stale/config.json").exists()
+    renewed = json.loads((tmp_path / "study/results/transfer_cube/hg/seed4.json").read_text())
+    assert renewed["config"]["run"]["strategy"]["threshold"] == 0.3
+    assert [renewed["rows"][0][k] for k in ("expert_labels", "success_rate")] == [rows[2][k] for k in (
+        "expert_labels", "success_rate")]  # the same shared round 0
     with pytest.raises(ConfigError, match=r"--arms \['dagger'\] not in the study; expected some of \['bc', 'hg'\]"):
         study.select_jobs(jobs, arms=["dagger"])
     assert study.select_jobs(jobs, arms=["hg"], seeds=[4]) == [jobs[1]]
