@@ -118,9 +118,9 @@ def _label_queries(recorder, root: Path, *, scene, collection, strategy: QueryCo
     frames = read_frames(root, rollouts["episode_index"].tolist(), [GATE_SCORE])
     scores = [np.stack(g[GATE_SCORE].to_numpy()).reshape(-1) for _, g in frames.groupby("episode_index", sort=False)]
     order = frames["episode_index"].drop_duplicates().tolist()
-    picks = strategy.select(scores, np.random.default_rng([round_index, *seeds]))
-    env, expert = scene.make_env(), collection.expert.make(scene.task)
     steps = strategy.steps_per_query(_checkpoint_chunk_size(checkpoint))
+    picks = strategy.select(scores, np.random.default_rng([round_index, *seeds]), steps)
+    env, expert = scene.make_env(), collection.expert.make(scene.task)
     ckpt_hash = checkpoint_hash(checkpoint)
     states: dict[int, list] = {}
     for pos, frame in tqdm(picks, desc=f"round {round_index} queries ({strategy.type})", unit="query"):

@@ -3,9 +3,9 @@
 The label-budget strategies (`stagger`, `lazy_dagger_query`) roll the learner out alone; the simulator state before
 every frame's action is saved with the episode (`save_states`: `meta/dagger_states/episode_XXXXXX.npz` in the
 dataset, written atomically; LeRobot's readers ignore it). After the round's rollouts, the strategy picks the states
-to label (`select_top`, `select_uniform`), and each chosen state is restored (`load_states`, bit-exact) and labelled
-as a human would label a replayed frame: the expert's action chunk from that state
-(`rollout.label_from_state`), recorded as its own short episode linked to its source episode and frame.
+to label (`select_top`, `select_uniform`; no two queries' chunks overlap), and each chosen state is restored
+(`load_states`, bit-exact) and labelled as a human would label a replayed frame: the expert's action chunk from that
+state (`rollout.label_from_state`), recorded as its own short episode linked to its source episode and frame.
 """
 
 from __future__ import annotations
@@ -52,27 +52,66 @@ def load_states(root: Path, episode_index: int) -> list[SimState]:
                 for step, qpos, qvel, physics in zip(z["step"], z["qpos"], z["qvel"], z["physics"], strict=True)]
 
 
-def query_count(n_states: int, fraction: float) -> int:
-    """⌈fraction · n_states⌉ (at least 1 when there are states)."""
-    return min(n_states, max(1, math.ceil(fraction * n_states))) if n_states else 0
+def query_count(n_states: int, fraction: float, span: int = 1) -> int:
+    """The queries of `span` labelled frames each that label ⌈fraction · n_states⌉ frames: ⌈⌈fraction · n_states⌉ /
+    span⌉ (at least 1 when there are states)."""
+    frames = min(n_states, max(1, math.ceil(fraction * n_states))) if n_states else 0
+    return -(-frames // span)
 
 
-def select_top(scores: list[np.ndarray], fraction: float) -> list[tuple[int, int]]:
-    """(episode position, frame) of the ⌈fraction · N⌉ highest scores over all N frames of all episodes, in
-    descending score order (ties: the earlier frame first). NaN scores are never chosen."""
+def select_top(scores: list[np.ndarray], fraction: float, span: int = 1) -> list[tuple[int, int]]:
+    """(episode position, frame) of the highest-scoring frames over all N frames of all episodes, in descending
+    score order (ties: the earlier frame first), NaN scores never chosen: `query_count(N, fraction, span)` queries of
+    `span` labelled frames each (1: a query is its frame), ⌈fraction · N⌉ labels in all. A query's frames
+    `[f, f + span)` overlap no other's: a frame within `span` of a chosen one in its episode is passed over, so
+    doubtful stretches get one chunk, not a chunk per frame."""
     flat = np.concatenate([np.asarray(s, np.float64) for s in scores]) if scores else np.zeros(0)
     owner = np.concatenate([np.full(len(s), i) for i, s in enumerate(scores)]) if scores else np.zeros(0, int)
     frame = np.concatenate([np.arange(len(s)) for s in scores]) if scores else np.zeros(0, int)
     finite = np.flatnonzero(np.isfinite(flat))
-    k = query_count(len(flat), fraction)
-    order = finite[np.argsort(-flat[finite], kind="stable")][:k]
-    return [(int(owner[i]), int(frame[i])) for i in order]
+    count = query_count(len(flat), fraction, span)
+    blocked = _Blocked(owner, span)
+    picks = []
+    for i in finite[np.argsort(-flat[finite], kind="stable")]:
+        if len(picks) == count:
+            break
+        if not blocked.taken(i):
+            blocked.take(i)
+            picks.append((int(owner[i]), int(frame[i])))
+    return picks
 
 
-def select_uniform(lengths: list[int], count: int, rng: np.random.Generator) -> list[tuple[int, int]]:
-    """`count` distinct (episode position, frame) drawn uniformly over all frames of episodes of `lengths`."""
-    total = int(sum(lengths))
-    flat = rng.choice(total, size=min(count, total), replace=False)
-    starts = np.cumsum([0, *lengths])
-    owner = np.searchsorted(starts, flat, side="right") - 1
-    return [(int(o), int(f - starts[o])) for o, f in zip(owner, flat, strict=True)]
+def select_uniform(lengths: list[int], count: int, rng: np.random.Generator, span: int = 1) -> list[tuple[int, int]]:
+    """`count` (episode position, frame) drawn uniformly over all frames of episodes of `lengths`, no two of one
+    episode within `span` frames (`select_top`'s rule; fewer when the episodes cannot hold `count`). Draws that
+    fall inside a chosen query's span are drawn again from the frames still free."""
+    owner = np.concatenate([np.full(n, i) for i, n in enumerate(lengths)]) if lengths else np.zeros(0, int)
+    frame = np.concatenate([np.arange(n) for n in lengths]) if lengths else np.zeros(0, int)
+    blocked = _Blocked(owner, span)
+    picks: list[tuple[int, int]] = []
+    while len(picks) < count and (free := blocked.free()).size:
+        for i in free[rng.choice(free.size, size=min(count - len(picks), free.size), replace=False)]:
+            if not blocked.taken(i):
+                blocked.take(i)
+                picks.append((int(owner[i]), int(frame[i])))
+    return picks
+
+
+class _Blocked:
+    """Flat frame indices (episodes concatenated) that a new query may not start at: within `span` of a chosen one in
+    its episode, so chosen chunks `[f, f + span)` never overlap."""
+
+    def __init__(self, owner: np.ndarray, span: int):
+        self.owner, self.span = owner, span
+        self.mask = np.zeros(len(owner), bool)
+
+    def taken(self, i: int) -> bool:
+        return bool(self.mask[i])
+
+    def take(self, i: int) -> None:
+        lo, hi = max(0, i - self.span + 1), min(len(self.mask), i + self.span)
+        near = np.arange(lo, hi)
+        self.mask[near[self.owner[near] == self.owner[i]]] = True
+
+    def free(self) -> np.ndarray:
+        return np.flatnonzero(~self.mask)

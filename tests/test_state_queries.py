@@ -52,8 +52,31 @@ def test_selections():
     scores = [np.array([0.1, 0.9, np.nan]), np.array([0.5, 0.95, 0.2, 0.3])]
     assert select_top(scores, 0.3) == [(1, 1), (0, 1), (1, 0)]  # ⌈0.3 · 7⌉ = 3 highest, NaN never
     assert query_count(7, 1.0) == 7 and query_count(7, 0.01) == 1 and query_count(0, 0.5) == 0
+    assert query_count(40, 0.3, span=5) == 3 and query_count(40, 0.01, span=5) == 1
     picks = select_uniform([3, 4], 5, np.random.default_rng(0))
     assert len(set(picks)) == 5 and all(f < (3, 4)[e] for e, f in picks)
+
+
+def test_chunk_queries_never_overlap():
+    # A doubtful stretch (frames 10-19 of episode 0) gets one 5-frame chunk; the next query is the best frame at
+    # least 5 frames from it, in either direction; another episode's frames are not blocked by it.
+    doubt = np.zeros(30)
+    doubt[10:20] = np.linspace(1.0, 0.9, 10)
+    doubt[3] = 0.5
+    other = np.full(30, 0.05)
+    other[12] = 0.95
+    assert select_top([doubt, other], 1.0, span=2)[:5] == [(0, 10), (0, 12), (0, 14), (1, 12), (0, 16)]
+    assert select_top([doubt, other], 0.25, span=5) == [(0, 10), (1, 12), (0, 15)]  # ⌈⌈0.25 · 60⌉ / 5⌉ = 3
+    assert select_top([doubt, other], 0.4, span=5)[3:] == [(0, 3), (1, 0)]  # then the lone peak, then the rest
+    for seed in range(20):
+        lengths = [23, 7, 40]
+        picks = select_uniform(lengths, 9, np.random.default_rng(seed), span=5)
+        assert len(picks) == 9 and all(f < lengths[e] for e, f in picks)
+        for e in range(3):
+            frames = sorted(f for p, f in picks if p == e)
+            assert all(b - a >= 5 for a, b in zip(frames, frames[1:]))
+    # more queries than the episodes can hold without overlap: as many as fit, none overlapping
+    assert len(select_uniform([10], 5, np.random.default_rng(0), span=5)) == 2
 
 
 @pytest.mark.parametrize(("config", "field"), [
@@ -95,21 +118,26 @@ def test_stagger_labels_one_chunk_per_rollout(tmp_path):
     assert np.isnan(np.stack(rollout_frames[schema.EXPERT_ACTION])).all()  # the expert was never asked online
 
 
-def test_lazy_dagger_query_labels_the_top_fraction_by_doubt_and_resumes_without_repeats(tmp_path):
+def test_lazy_dagger_query_labels_the_top_fraction_by_doubt_without_overlap_and_resumes_without_repeats(tmp_path):
     out = tmp_path / "lazy_query"
-    cfg = tiny_run_config(out, strategy=LazyDAggerQueryConfig(fraction=0.1, doubt=DoubtSettings(passes=3)),
+    cfg = tiny_run_config(out, strategy=LazyDAggerQueryConfig(fraction=0.3, doubt=DoubtSettings(passes=3)),
                           eval_episodes=1)
     run(cfg)
     table, rollouts, queries, sources = _queries(out)
     frames = data_frames(out / "dataset")
     rollout_frames = frames[frames.episode_index.isin(rollouts.episode_index)]
     doubt = rollout_frames[schema.GATE_SCORE].to_numpy(np.float64).reshape(-1)
-    n = len(doubt)
-    assert np.isfinite(doubt).all() and len(sources) == math.ceil(0.1 * n)
+    n, chunk = len(doubt), 5  # the tiny ACT's chunk_size: a query labels 5 frames
+    assert np.isfinite(doubt).all() and len(sources) == math.ceil(math.ceil(0.3 * n) / chunk)
     chosen = {(s["episode_index"], s["frame_index"]) for s in sources}
+    # the highest-doubt frames, each passed over when within a chunk of a higher one chosen in its episode
     keys = list(zip(rollout_frames.episode_index, rollout_frames.frame_index, strict=True))
-    ranked = [keys[i] for i in np.argsort(-doubt, kind="stable")]
-    assert chosen == set(ranked[: len(sources)])
+    expected = []
+    for episode, frame in (keys[i] for i in np.argsort(-doubt, kind="stable")):
+        if all(e != episode or abs(f - frame) >= chunk for e, f in expected):
+            expected.append((episode, frame))
+    assert chosen == set(expected[: len(sources)])
+    assert queries.n_expert_labels.sum() <= math.ceil(0.3 * n) + chunk - 1  # about α · N labels, not α · N chunks
     # Collecting the same round again (a resumed round) repeats neither a rollout nor a query.
     from lerobot_dagger.collection import collect_round, collection_seed
 

@@ -2,9 +2,13 @@
 `002_75b61c2f49d3304d.txt`, where it is LazyDAgger's first form).
 
 The learner rolls out alone; at every visited state its doubt U(s) is computed from M dropout passes
-(`gating.doubt`, `doubt.passes`; `gate_score` = U(s)). After the round's rollouts only the ⌈`fraction` · N⌉ states
-of highest doubt among the round's N visited states are labelled (`selection="doubt"`), or the same count drawn
-uniformly (`selection="random"`, the control the paper compares against).
+(`gating.doubt`, `doubt.passes`; `gate_score` = U(s)). After the round's rollouts ⌈`fraction` · N⌉ of the round's N
+visited states' worth of labels are asked for: with `label="frame"` the ⌈`fraction` · N⌉ states of highest doubt,
+with `label="chunk"` (a query labels the expert's `chunk_steps` steps from its state) ⌈⌈`fraction` · N⌉ /
+chunk_steps⌉ states of highest doubt whose chunks do not overlap (`state_queries.select_top`); or as many drawn
+uniformly (`selection="random"`, the control the paper compares against). Without the no-overlap rule a doubtful
+stretch of frames would be labelled chunk_steps times over, swamping the aggregate (20× the round's frames at α = 0.2
+and 20-step chunks).
 """
 
 from __future__ import annotations
@@ -42,10 +46,11 @@ class LazyDAggerQueryConfig(QueryConfig):
         require(self.doubt.estimator == "mc_dropout", f"strategy.doubt.estimator={self.doubt.estimator!r} is not "
                 "supported here; expected 'mc_dropout' (the ensemble's members are trained for gated strategies)")
 
-    def select(self, scores, rng):
+    def select(self, scores, rng, span):
         if self.selection == "doubt":
-            return select_top(scores, self.fraction)
-        return select_uniform([len(s) for s in scores], query_count(sum(len(s) for s in scores), self.fraction), rng)
+            return select_top(scores, self.fraction, span)
+        lengths = [len(s) for s in scores]
+        return select_uniform(lengths, query_count(sum(lengths), self.fraction, span), rng, span)
 
 
 @register_strategy(LazyDAggerQueryConfig)

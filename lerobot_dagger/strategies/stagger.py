@@ -29,10 +29,10 @@ class StaggerConfig(QueryConfig):
         require(isinstance(self.queries, int) and self.queries >= 1,
                 f"strategy.queries={self.queries!r} is invalid; expected an integer >= 1")
 
-    def select(self, scores, rng):
+    def select(self, scores, rng, span):
         picks = []
         for i, s in enumerate(scores):
-            picks += [(i, frame) for _, frame in select_uniform([len(s)], self.queries, rng)]
+            picks += [(i, frame) for _, frame in select_uniform([len(s)], self.queries, rng, span)]
         return picks
 
 
