@@ -208,18 +208,10 @@ def results_fields(encoded: dict) -> dict:
 
 
 def as_read_today(config: dict) -> dict:
-    """A record's `config` as this version reads it: run-config fields added since it was written take their
-    defaults (which keep the old behaviour), so they are no change; one this version cannot decode (a field since
-    removed) is compared as written."""
-    import draccus
+    """A record's `config` as this version reads it (`loop.read_today`: fields added since are no change)."""
+    from lerobot_dagger.loop import read_today
 
-    from lerobot_dagger.loop import RunConfig, encode_config
-
-    try:
-        run = results_fields(encode_config(draccus.decode(RunConfig, config["run"])))
-    except draccus.utils.DraccusException:
-        run = config["run"]
-    return config | {"run": run}
+    return config | {"run": results_fields(read_today(config["run"]))}
 
 
 def load_study(path: Path) -> StudyConfig:

@@ -178,14 +178,19 @@ def encode_config(cfg: RunConfig) -> dict:
         return json.loads(json.dumps(draccus.encode(cfg), default=str))
 
 
-def saved_config(path: Path) -> dict:
-    """A run's `config.json` as this version reads it, encoded: fields added since the run was written take their
-    defaults (which keep the old behaviour), so they are no change; a file this version cannot parse (a field
-    since removed) is compared as written."""
+def read_today(encoded: dict) -> dict:
+    """An encoded run config written by some version (a run's `config.json`, a study record's) as this version reads
+    it, encoded: fields added since take their defaults (which keep the old behaviour), so they are no change; one
+    this version cannot decode (a field since removed) is returned as written, to be compared so."""
     try:
-        return encode_config(load_config(path))
+        return encode_config(draccus.decode(RunConfig, encoded))
     except draccus.utils.DraccusException:
-        return json.loads(path.read_text())
+        return encoded
+
+
+def saved_config(path: Path) -> dict:
+    """A run's `config.json` as this version reads it (`read_today`)."""
+    return read_today(json.loads(path.read_text()))
 
 
 def save_config(cfg: RunConfig, path: Path) -> None:
