@@ -21,8 +21,8 @@ What it does (nothing else):
      the shared round-0 jobs those need, then writes from every record found (a partial study says which jobs it
      lacks), into `results_dir` beside them: `study.csv` (a row per checkpoint), `study_<task>.png` (success against
      cumulative expert labels, expert cost and context switches; one line per arm, the mean over seeds with a band
-     from the lowest to the highest seed) and `study.md` (the table, generated from the same rows); with
-     `--readme FILE` the table replaces what stands between `<!-- study-table:start -->` and
+     from the lowest to the highest seed) and `study.md` (the table and the study's goals judged from the same rows,
+     `study_goals`); with `--readme FILE` that text replaces what stands between `<!-- study-table:start -->` and
      `<!-- study-table:end -->` there.
 
 Why submitit: the same `submit` / `result` calls run a job as a local process, in this process or as a SLURM job
@@ -529,6 +529,142 @@ def study_table(rows: list[dict], expected: list[tuple[str, str, int]] | None = 
     return "\n".join(lines) + "\n\n" + "\n".join(notes) + "\n"
 
 
+#: The study's questions (issue "The evidence"), per task: points over BC at equal labels, final success (%).
+GOALS = {"transfer_cube": {"over_bc": 15, "final": 95}, "insertion": {"over_bc": 25, "final": 85}}
+#: Fractions of the labels asked for: of BC's to reach its last-round success; of HG-DAgger's new ones (after round
+#: 0) for a gated arm to reach HG-DAgger's last-round success. Fewer context switches of LazyDAgger than SafeDAgger.
+LABELS_OF_BC, LABELS_OF_HG, FEWER_SWITCHES = 1 / 3, 0.40, 0.40
+GATED = ("ensemble_dagger", "safe_dagger", "lazy_dagger", "thrifty_dagger")
+
+
+def _curves(rows: list[dict]) -> dict[tuple[str, str], dict[int, list[dict]]]:
+    """(task, arm) → seed → its rows in round order."""
+    out: dict[tuple[str, str], dict[int, list[dict]]] = {}
+    for r in sorted(rows, key=lambda r: r["round"]):
+        out.setdefault((r["task"], r["arm"]), {}).setdefault(r["seed"], []).append(r)
+    return out
+
+
+def _strategy_type(curve: dict[int, list[dict]]) -> str:
+    return next(iter(curve.values()))[0]["strategy"].split(":")[0]
+
+
+def _reach(curve: list[dict], target: float, since: int) -> float | None:
+    """The labels after `since` at the first checkpoint of `curve` whose success reaches `target` (None: never)."""
+    return next((r["expert_labels"] - since for r in curve if r["success_rate"] >= target - 1e-9), None)
+
+
+def _ratio(values: list[float | None]) -> str:
+    """The mean of the seeds' fractions, and on how many seeds the target was not reached."""
+    reached = [v for v in values if v is not None]
+    if not reached:
+        return "not reached"
+    mean = f"{sum(reached) / len(reached):.2f}×"
+    missed = len(values) - len(reached)
+    return f"{mean} (not reached on {missed} of {len(values)})" if missed else mean
+
+
+def study_goals(rows: list[dict], expected: list[tuple[str, str, int]] | None = None) -> str:
+    """The study's questions answered from its rows, per task: a table of each arm against BC and HG-DAgger on the
+    seeds both have (success at the arm's last-round labels against BC's success interpolated linearly at those
+    labels, the same seed; the labels at which the arm first reaches BC's last-round success, as a fraction of BC's;
+    for a gated arm the new labels at which it first reaches HG-DAgger's last-round success, as a fraction of
+    HG-DAgger's new labels), then each goal with its verdict. A goal is judged only when every `expected` seed of the
+    arms it compares is in; before that it says "not judged yet" beside the numbers so far."""
+    import numpy as np
+
+    curves, lines = _curves(rows), []
+    expected = expected or [(t, a, s) for (t, a), c in curves.items() for s in c]
+    for task in dict.fromkeys(r["task"] for r in rows):
+        arms = {arm: c for (t, arm), c in curves.items() if t == task}
+        by_type = {}
+        for arm, c in arms.items():
+            by_type.setdefault(_strategy_type(c), []).append(arm)
+        bc = arms.get(next(iter(by_type.get("bc", [])), None))
+        hg = arms.get(next(iter(by_type.get("hg_dagger", [])), None))
+        if bc is None:
+            continue
+        complete = {arm for arm in arms if all(s in arms[arm] for t, a, s in expected if (t, a) == (task, arm))}
+        lines += [f"**{task}**, against `bc` (and, for the gated arms, `hg_dagger`) on the seeds both have:", "",
+                  "| arm | seeds | success − BC's at its labels (points) | labels to BC's last success (× BC's) | "
+                  "new labels to HG-DAgger's last success (× its) | context switches | last success (%) |",
+                  "|---|---|---|---|---|---|---|"]
+        summary = {}
+        for arm, curve in arms.items():
+            seeds = sorted(set(curve) & set(bc))
+            if not seeds or curve is bc:
+                continue
+            gaps, to_bc = [], []
+            for s in seeds:
+                last, bc_labels = curve[s][-1], [r["expert_labels"] for r in bc[s]]
+                if last["expert_labels"] <= bc_labels[-1]:
+                    bc_there = np.interp(last["expert_labels"], bc_labels, [r["success_rate"] for r in bc[s]])
+                    gaps.append(100 * (last["success_rate"] - bc_there))
+                reached = _reach(curve[s], bc[s][-1]["success_rate"], 0)
+                to_bc.append(None if reached is None else reached / bc_labels[-1])
+            to_hg = []
+            if hg is not None and _strategy_type(curve) in GATED:
+                for s in sorted(set(seeds) & set(hg)):
+                    since = hg[s][0]["expert_labels"]
+                    reached = _reach(curve[s][1:], hg[s][-1]["success_rate"], since)
+                    to_hg.append(None if reached is None else reached / (hg[s][-1]["expert_labels"] - since))
+            gap = sum(gaps) / len(gaps) if len(gaps) == len(seeds) else None
+            summary[arm] = {"seeds": seeds, "gap": gap, "to_bc": to_bc, "to_hg": to_hg,
+                            "switches": np.mean([curve[s][-1]["context_switches"] for s in seeds]),
+                            "final": np.mean([100 * curve[s][-1]["success_rate"] for s in seeds])}
+            gap_text = "beyond BC's labels" if gap is None else f"{gap:+.1f}"
+            lines.append(f"| {arm} | {', '.join(map(str, seeds))} | {gap_text} | {_ratio(to_bc)} | "
+                         f"{_ratio(to_hg) if to_hg else '–'} | {summary[arm]['switches']:.0f} | "
+                         f"{summary[arm]['final']:.1f} |")
+        lines += ["", *_verdicts(task, summary, by_type, complete), ""]
+    return "\n".join(lines)
+
+
+def _verdicts(task: str, summary: dict[str, dict], by_type: dict[str, list[str]], complete: set[str]) -> list[str]:
+    """One line per goal of `task`: the best arm's number, the target, met / not met / not judged yet."""
+    goal = GOALS.get(task, {})
+
+    def verdict(ok: bool, arms: list[str]) -> str:
+        judged = all(a in complete for a in arms) and next(iter(by_type["bc"])) in complete
+        return ("met" if ok else "not met") if judged else "not judged yet (seeds missing)"
+
+    out = []
+    gaps = {a: v["gap"] for a, v in summary.items() if v["gap"] is not None}
+    if gaps and "over_bc" in goal:
+        best = max(gaps, key=gaps.get)
+        out.append(f"- At equal labels the best arm, `{best}`, is {gaps[best]:+.1f} points from BC (goal ≥ "
+                   f"+{goal['over_bc']}): {verdict(gaps[best] >= goal['over_bc'], list(gaps))}.")
+    fractions = {a: sum(v["to_bc"]) / len(v["to_bc"]) for a, v in summary.items() if None not in v["to_bc"]}
+    if summary:
+        best = min(fractions, key=fractions.get) if fractions else None
+        text = f"`{best}` with {fractions[best]:.2f}× BC's labels" if best else "no arm on every seed"
+        out.append(f"- BC's last-round success is reached by {text} (goal ≤ {LABELS_OF_BC:.2f}×): "
+                   f"{verdict(bool(best) and fractions[best] <= LABELS_OF_BC, list(summary))}.")
+    gated = {a: sum(v["to_hg"]) / len(v["to_hg"]) for a, v in summary.items() if v["to_hg"] and None not in v["to_hg"]}
+    candidates = [a for a, v in summary.items() if v["to_hg"]]
+    if candidates:
+        best = min(gated, key=gated.get) if gated else None
+        text = f"`{best}` with {gated[best]:.2f}× its new labels" if best else "no gated arm on every seed"
+        out.append(f"- HG-DAgger's last-round success is reached by {text} (goal ≤ {LABELS_OF_HG:.2f}×): "
+                   f"{verdict(bool(best) and gated[best] <= LABELS_OF_HG, candidates + by_type['hg_dagger'])}.")
+    for lazy in by_type.get("lazy_dagger", []):
+        for safe in by_type.get("safe_dagger", []):
+            if lazy in summary and safe in summary and summary[safe]["switches"] > 0:
+                fewer = 1 - summary[lazy]["switches"] / summary[safe]["switches"]
+                out.append(f"- `{lazy}` switches control {fewer:.0%} less often than `{safe}` (goal ≥ "
+                           f"{FEWER_SWITCHES:.0%}): {verdict(fewer >= FEWER_SWITCHES, [lazy, safe])}.")
+    if summary and "final" in goal:
+        best = max(summary, key=lambda a: summary[a]["final"])
+        out.append(f"- The best last-round success is `{best}`'s {summary[best]['final']:.1f}% (goal ≥ "
+                   f"{goal['final']}%): {verdict(summary[best]['final'] >= goal['final'], list(summary))}.")
+    return out
+
+
+def study_report(rows: list[dict], expected: list[tuple[str, str, int]] | None = None) -> str:
+    """What `study.md` and the README's block hold: the table, then the goals."""
+    return study_table(rows, expected) + "\n" + study_goals(rows, expected)
+
+
 def missing_jobs(missing: list[tuple[str, str, int]], expected: list[tuple[str, str, int]]) -> str:
     """`missing` (task, arm, seed) jobs in a phrase, arms grouped by the seeds they lack ("every arm" where all
     of the task's arms lack them)."""
@@ -572,8 +708,8 @@ def main(argv: list[str] | None = None) -> int:
     csv_path = write_csv(rows, out / "study.csv")
     rows = read_csv(csv_path)  # plots and table from the file's rows, exactly
     pngs = plot_study(rows, out)
-    table = study_table(rows, expected=[(t, a, s) for t in study.tasks for a in (arm.name for arm in study.arms)
-                                        for s in study.seeds])
+    table = study_report(rows, expected=[(t, a, s) for t in study.tasks for a in (arm.name for arm in study.arms)
+                                         for s in study.seeds])
     (out / "study.md").write_text(table)
     if args.readme:
         update_readme(args.readme, table)

@@ -242,7 +242,8 @@ def test_study_runs_through_submitit_is_killed_and_resumes_without_rerunning_fin
     assert json.loads((tmp_path / "study/runs/transfer_cube/hg/seed4/config.json").read_text())["round0_from"] == str(
         shared)
     table = (tmp_path / "study/results/study.md").read_text()
-    assert table == study.study_table(rows) and table in readme.read_text() and "old" not in readme.read_text()
+    assert table == study.study_report(rows) and table in readme.read_text() and "old" not in readme.read_text()
+    assert "**transfer_cube**" in table and "| hg | 4 |" in table  # the goals, from the same rows
     assert readme.read_text().startswith("intro\n") and readme.read_text().endswith("rest\n")
     assert (tmp_path / "study/results/study_transfer_cube.png").stat().st_size > 0
     assert all(r["job_seconds"] > 0 for r in rows) and "Partial" not in table
@@ -458,3 +459,31 @@ def test_sample_spread_is_zero_for_a_deterministic_policy_and_not_for_a_diffusio
     lines = [line for line in capsys.readouterr().out.splitlines() if " states, " in line]
     assert "(act, prediction_type=-): 2 states, first-action std (largest dim) mean 0.0000" in lines[0]
     assert "(diffusion, prediction_type=epsilon): 2 states" in lines[1] and len(lines) == 2
+
+
+def test_study_goals_compare_at_equal_labels_and_judge_only_complete_arms():
+    study = _script("study")
+
+    def curve(arm, strategy, seed, labels, success, switches=0):
+        return [{"task": "transfer_cube", "arm": arm, "strategy": strategy, "seed": seed, "round": k,
+                 "expert_labels": n, "success_rate": p, "context_switches": switches * k}
+                for k, (n, p) in enumerate(zip(labels, success, strict=True))]
+
+    rows = [*curve("bc", "bc", 0, [1000, 2000, 3000], [0.4, 0.6, 0.8]),
+            *curve("hg", "hg_dagger", 0, [1000, 1500, 2000], [0.4, 0.7, 0.7], switches=10),
+            *curve("lazy", "lazy_dagger:tau_auto=0.1", 0, [1000, 1100, 1300], [0.4, 0.7, 0.8], switches=2),
+            *curve("safe", "safe_dagger", 0, [1000, 1200, 1400], [0.4, 0.5, 0.5], switches=20)]
+    report = study.study_goals(rows)
+    # hg at 2000 labels: 70% against BC's 60% there; lazy at 1300: 80% against BC's interpolated 46%
+    assert "| hg | 0 | +10.0 | not reached | – | 20 | 70.0 |" in report
+    assert "| lazy | 0 | +34.0 | 0.43× | 0.10× | 4 | 80.0 |" in report  # 1300 / 3000; (1100 - 1000) / (2000 - 1000)
+    assert "| safe | 0 | +2.0 | not reached | not reached | 40 | 50.0 |" in report  # BC at 1400: 48%
+    assert "the best arm, `lazy`, is +34.0 points from BC (goal ≥ +15): met" in report
+    assert "reached by `lazy` with 0.43× BC's labels (goal ≤ 0.33×): not met" in report
+    assert "reached by `lazy` with 0.10× its new labels (goal ≤ 0.40×): met" in report
+    assert "`lazy` switches control 90% less often than `safe` (goal ≥ 40%): met" in report
+    assert "`lazy`'s 80.0% (goal ≥ 95%): not met" in report
+    # with a seed of BC expected but missing, nothing is judged; the numbers so far stay
+    partial = study.study_goals(rows, expected=[("transfer_cube", a, s) for a in ("bc", "hg", "lazy", "safe")
+                                                for s in (0, 1)])
+    assert "+34.0 points from BC (goal ≥ +15): not judged yet (seeds missing)" in partial and " met" not in partial
