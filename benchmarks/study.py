@@ -529,11 +529,13 @@ def study_table(rows: list[dict], expected: list[tuple[str, str, int]] | None = 
     return "\n".join(lines) + "\n\n" + "\n".join(notes) + "\n"
 
 
-#: The study's questions (issue "The evidence"), per task: points over BC at equal labels, final success (%).
-GOALS = {"transfer_cube": {"over_bc": 15, "final": 95}, "insertion": {"over_bc": 25, "final": 85}}
+#: The study's questions (issues "The evidence", "Gated DAgger variants", "Label-budget variants"), per task: points
+#: over BC at equal labels, final success (%), and whether Warm-Stagger is asked to beat BC at equal cost there.
+GOALS = {"transfer_cube": {"over_bc": 15, "final": 95}, "insertion": {"over_bc": 25, "final": 85, "stagger_cost": True}}
 #: Fractions of the labels asked for: of BC's to reach its last-round success; of HG-DAgger's new ones (after round
-#: 0) for a gated arm to reach HG-DAgger's last-round success. Fewer context switches of LazyDAgger than SafeDAgger.
-LABELS_OF_BC, LABELS_OF_HG, FEWER_SWITCHES = 1 / 3, 0.40, 0.40
+#: 0) for a gated arm to reach HG-DAgger's last-round success; of β-DAgger's new ones for `lazy_dagger_query`, at 95%
+#: of its success. Fewer context switches of LazyDAgger than SafeDAgger.
+LABELS_OF_BC, LABELS_OF_HG, LABELS_OF_DAGGER, SHARE_OF_DAGGER, FEWER_SWITCHES = 1 / 3, 0.40, 1 / 3, 0.95, 0.40
 GATED = ("ensemble_dagger", "safe_dagger", "lazy_dagger", "thrifty_dagger")
 
 
@@ -545,114 +547,151 @@ def _curves(rows: list[dict]) -> dict[tuple[str, str], dict[int, list[dict]]]:
     return out
 
 
-def _strategy_type(curve: dict[int, list[dict]]) -> str:
-    return next(iter(curve.values()))[0]["strategy"].split(":")[0]
+def _strategy(curve: dict[int, list[dict]]) -> tuple[str, dict[str, str]]:
+    """An arm's strategy as (type, {field: value}), from its `name:field=value,...` spec."""
+    name, _, params = next(iter(curve.values()))[0]["strategy"].partition(":")
+    return name, dict(p.split("=", 1) for p in params.split(",") if p)
 
 
-def _reach(curve: list[dict], target: float, since: int) -> float | None:
-    """The labels after `since` at the first checkpoint of `curve` whose success reaches `target` (None: never)."""
-    return next((r["expert_labels"] - since for r in curve if r["success_rate"] >= target - 1e-9), None)
+def _over(curve: dict[int, list[dict]], other: dict[int, list[dict]], column: str) -> float | None:
+    """Points of `curve`'s last-round success over `other`'s at the same `column` value (labels or cost; `other`
+    interpolated linearly between its checkpoints), the mean over the seeds both have; None where `curve` spent more
+    than `other`'s last round on some seed."""
+    import numpy as np
+
+    gaps = []
+    for s in sorted(set(curve) & set(other)):
+        x, xs = curve[s][-1][column], [r[column] for r in other[s]]
+        if x > xs[-1]:
+            return None
+        gaps.append(100 * (curve[s][-1]["success_rate"] - np.interp(x, xs, [r["success_rate"] for r in other[s]])))
+    return sum(gaps) / len(gaps) if gaps else None
+
+
+def _to_reach(curve: dict[int, list[dict]], other: dict[int, list[dict]], share: float = 1.0,
+              new: bool = False) -> list[float | None]:
+    """Per seed both have, the labels at which `curve` first reaches `share` of `other`'s last-round success, as a
+    fraction of `other`'s last-round labels (`new`: both counted after round 0); None where it never does."""
+    out = []
+    for s in sorted(set(curve) & set(other)):
+        since = other[s][0]["expert_labels"] if new else 0
+        target = share * other[s][-1]["success_rate"] - 1e-9
+        labels = next((r["expert_labels"] for r in curve[s][int(new):] if r["success_rate"] >= target), None)
+        out.append(None if labels is None else (labels - since) / (other[s][-1]["expert_labels"] - since))
+    return out
 
 
 def _ratio(values: list[float | None]) -> str:
     """The mean of the seeds' fractions, and on how many seeds the target was not reached."""
     reached = [v for v in values if v is not None]
     if not reached:
-        return "not reached"
+        return "not reached" if values else "–"
     mean = f"{sum(reached) / len(reached):.2f}×"
     missed = len(values) - len(reached)
     return f"{mean} (not reached on {missed} of {len(values)})" if missed else mean
 
 
+def _mean(values: list[float | None]) -> float | None:
+    return sum(values) / len(values) if values and None not in values else None
+
+
 def study_goals(rows: list[dict], expected: list[tuple[str, str, int]] | None = None) -> str:
-    """The study's questions answered from its rows, per task: a table of each arm against BC and HG-DAgger on the
-    seeds both have (success at the arm's last-round labels against BC's success interpolated linearly at those
-    labels, the same seed; the labels at which the arm first reaches BC's last-round success, as a fraction of BC's;
-    for a gated arm the new labels at which it first reaches HG-DAgger's last-round success, as a fraction of
-    HG-DAgger's new labels), then each goal with its verdict. A goal is judged only when every `expected` seed of the
-    arms it compares is in; before that it says "not judged yet" beside the numbers so far."""
+    """The study's questions answered from its rows, per task: a table of each arm against BC (its success at its
+    last-round labels against BC's interpolated there, the same seeds; the labels at which it first reaches BC's
+    last-round success, × BC's) and, for a gated arm, HG-DAgger (the new labels at which it first reaches
+    HG-DAgger's last-round success, × HG-DAgger's new labels); then each goal with its verdict. A goal is judged
+    only when every `expected` seed of the arms it compares is in; before that it says "not judged yet" beside the
+    numbers so far. Arms are recognised by their strategy (`bc`, `hg_dagger`, `dagger`, the gated ones,
+    `lazy_dagger_query` and its `selection=random` control, `stagger`)."""
     import numpy as np
 
     curves, lines = _curves(rows), []
     expected = expected or [(t, a, s) for (t, a), c in curves.items() for s in c]
     for task in dict.fromkeys(r["task"] for r in rows):
         arms = {arm: c for (t, arm), c in curves.items() if t == task}
-        by_type = {}
-        for arm, c in arms.items():
-            by_type.setdefault(_strategy_type(c), []).append(arm)
-        bc = arms.get(next(iter(by_type.get("bc", [])), None))
-        hg = arms.get(next(iter(by_type.get("hg_dagger", [])), None))
-        if bc is None:
+        kind = {arm: _strategy(c)[0] for arm, c in arms.items()}
+        first = {k: next((a for a in arms if kind[a] == k), None) for k in ("bc", "hg_dagger", "dagger")}
+        if first["bc"] is None:
             continue
-        complete = {arm for arm in arms if all(s in arms[arm] for t, a, s in expected if (t, a) == (task, arm))}
-        lines += [f"**{task}**, against `bc` (and, for the gated arms, `hg_dagger`) on the seeds both have:", "",
+        bc, hg = arms[first["bc"]], arms.get(first["hg_dagger"])
+        complete = {a for a in arms if all(s in arms[a] for t, x, s in expected if (t, x) == (task, a))}
+        lines += [f"**{task}**, against `{first['bc']}` (and, for the gated arms, `{first['hg_dagger']}`) on the seeds "
+                  "both have:", "",
                   "| arm | seeds | success − BC's at its labels (points) | labels to BC's last success (× BC's) | "
                   "new labels to HG-DAgger's last success (× its) | context switches | last success (%) |",
                   "|---|---|---|---|---|---|---|"]
         summary = {}
         for arm, curve in arms.items():
             seeds = sorted(set(curve) & set(bc))
-            if not seeds or curve is bc:
+            if not seeds or arm == first["bc"]:
                 continue
-            gaps, to_bc = [], []
-            for s in seeds:
-                last, bc_labels = curve[s][-1], [r["expert_labels"] for r in bc[s]]
-                if last["expert_labels"] <= bc_labels[-1]:
-                    bc_there = np.interp(last["expert_labels"], bc_labels, [r["success_rate"] for r in bc[s]])
-                    gaps.append(100 * (last["success_rate"] - bc_there))
-                reached = _reach(curve[s], bc[s][-1]["success_rate"], 0)
-                to_bc.append(None if reached is None else reached / bc_labels[-1])
-            to_hg = []
-            if hg is not None and _strategy_type(curve) in GATED:
-                for s in sorted(set(seeds) & set(hg)):
-                    since = hg[s][0]["expert_labels"]
-                    reached = _reach(curve[s][1:], hg[s][-1]["success_rate"], since)
-                    to_hg.append(None if reached is None else reached / (hg[s][-1]["expert_labels"] - since))
-            gap = sum(gaps) / len(gaps) if len(gaps) == len(seeds) else None
-            summary[arm] = {"seeds": seeds, "gap": gap, "to_bc": to_bc, "to_hg": to_hg,
+            gated = hg is not None and kind[arm] in GATED
+            summary[arm] = {"gap": _over(curve, bc, "expert_labels"), "to_bc": _to_reach(curve, bc),
+                            "to_hg": _to_reach(curve, hg, new=True) if gated else [],
                             "switches": np.mean([curve[s][-1]["context_switches"] for s in seeds]),
                             "final": np.mean([100 * curve[s][-1]["success_rate"] for s in seeds])}
-            gap_text = "beyond BC's labels" if gap is None else f"{gap:+.1f}"
-            lines.append(f"| {arm} | {', '.join(map(str, seeds))} | {gap_text} | {_ratio(to_bc)} | "
-                         f"{_ratio(to_hg) if to_hg else '–'} | {summary[arm]['switches']:.0f} | "
-                         f"{summary[arm]['final']:.1f} |")
-        lines += ["", *_verdicts(task, summary, by_type, complete), ""]
+            v = summary[arm]
+            gap = "beyond BC's labels" if v["gap"] is None else f"{v['gap']:+.1f}"
+            lines.append(f"| {arm} | {', '.join(map(str, seeds))} | {gap} | {_ratio(v['to_bc'])} | "
+                         f"{_ratio(v['to_hg'])} | {v['switches']:.0f} | {v['final']:.1f} |")
+        lines += ["", *_verdicts(task, arms, kind, first, summary, complete), ""]
     return "\n".join(lines)
 
 
-def _verdicts(task: str, summary: dict[str, dict], by_type: dict[str, list[str]], complete: set[str]) -> list[str]:
-    """One line per goal of `task`: the best arm's number, the target, met / not met / not judged yet."""
-    goal = GOALS.get(task, {})
+def _verdicts(task: str, arms: dict, kind: dict[str, str], first: dict[str, str | None], summary: dict[str, dict],
+              complete: set[str]) -> list[str]:
+    """One line per goal of `task` that its arms can answer: the best arm's number, the target, met / not met /
+    not judged yet."""
+    goal, bc = GOALS.get(task, {}), first["bc"]
 
-    def verdict(ok: bool, arms: list[str]) -> str:
-        judged = all(a in complete for a in arms) and next(iter(by_type["bc"])) in complete
-        return ("met" if ok else "not met") if judged else "not judged yet (seeds missing)"
+    def verdict(ok: bool, compared: list[str]) -> str:
+        if not all(a in complete for a in [*compared, bc]):
+            return "not judged yet (seeds missing)"
+        return "met" if ok else "not met"
 
     out = []
     gaps = {a: v["gap"] for a, v in summary.items() if v["gap"] is not None}
     if gaps and "over_bc" in goal:
         best = max(gaps, key=gaps.get)
         out.append(f"- At equal labels the best arm, `{best}`, is {gaps[best]:+.1f} points from BC (goal ≥ "
-                   f"+{goal['over_bc']}): {verdict(gaps[best] >= goal['over_bc'], list(gaps))}.")
-    fractions = {a: sum(v["to_bc"]) / len(v["to_bc"]) for a, v in summary.items() if None not in v["to_bc"]}
-    if summary:
-        best = min(fractions, key=fractions.get) if fractions else None
-        text = f"`{best}` with {fractions[best]:.2f}× BC's labels" if best else "no arm on every seed"
-        out.append(f"- BC's last-round success is reached by {text} (goal ≤ {LABELS_OF_BC:.2f}×): "
-                   f"{verdict(bool(best) and fractions[best] <= LABELS_OF_BC, list(summary))}.")
-    gated = {a: sum(v["to_hg"]) / len(v["to_hg"]) for a, v in summary.items() if v["to_hg"] and None not in v["to_hg"]}
-    candidates = [a for a, v in summary.items() if v["to_hg"]]
-    if candidates:
-        best = min(gated, key=gated.get) if gated else None
-        text = f"`{best}` with {gated[best]:.2f}× its new labels" if best else "no gated arm on every seed"
-        out.append(f"- HG-DAgger's last-round success is reached by {text} (goal ≤ {LABELS_OF_HG:.2f}×): "
-                   f"{verdict(bool(best) and gated[best] <= LABELS_OF_HG, candidates + by_type['hg_dagger'])}.")
-    for lazy in by_type.get("lazy_dagger", []):
-        for safe in by_type.get("safe_dagger", []):
-            if lazy in summary and safe in summary and summary[safe]["switches"] > 0:
-                fewer = 1 - summary[lazy]["switches"] / summary[safe]["switches"]
-                out.append(f"- `{lazy}` switches control {fewer:.0%} less often than `{safe}` (goal ≥ "
-                           f"{FEWER_SWITCHES:.0%}): {verdict(fewer >= FEWER_SWITCHES, [lazy, safe])}.")
+                   f"+{goal['over_bc']}): {verdict(gaps[best] >= goal['over_bc'], list(summary))}.")
+    for column, of, target, text in (("to_bc", "BC's labels", LABELS_OF_BC, "BC's last-round success"),
+                                     ("to_hg", "HG-DAgger's new labels", LABELS_OF_HG,
+                                      "HG-DAgger's last-round success (gated arms)")):
+        candidates = [a for a, v in summary.items() if v[column]]
+        if not candidates:
+            continue
+        means = {a: m for a in candidates if (m := _mean(summary[a][column])) is not None}
+        best = min(means, key=means.get) if means else None
+        found = f"`{best}` with {means[best]:.2f}× {of}" if best else "no arm on every seed"
+        compared = candidates + ([first["hg_dagger"]] if column == "to_hg" else [])
+        out.append(f"- {text} is reached by {found} (goal ≤ {target:.2f}×): "
+                   f"{verdict(bool(best) and means[best] <= target, compared)}.")
+    for lazy in (a for a in summary if kind[a] == "lazy_dagger"):
+        for safe in (a for a in summary if kind[a] == "safe_dagger" and summary[a]["switches"] > 0):
+            fewer = 1 - summary[lazy]["switches"] / summary[safe]["switches"]
+            out.append(f"- `{lazy}` switches control {fewer:.0%} less often than `{safe}` (goal ≥ "
+                       f"{FEWER_SWITCHES:.0%}): {verdict(fewer >= FEWER_SWITCHES, [lazy, safe])}.")
+    random = {a for a in arms if kind[a] == "lazy_dagger_query" and _strategy(arms[a])[1].get("selection") == "random"}
+    for query in (a for a in summary if kind[a] == "lazy_dagger_query" and a not in random):
+        if first["dagger"] is not None:
+            dagger = arms[first["dagger"]]
+            share = _mean(_to_reach(arms[query], dagger, SHARE_OF_DAGGER, new=True))
+            found = "never" if share is None else f"with {share:.2f}× its new labels"
+            out.append(f"- `{query}` reaches {SHARE_OF_DAGGER:.0%} of `{first['dagger']}`'s last-round success {found} "
+                       f"(goal ≤ {LABELS_OF_DAGGER:.2f}×): "
+                       f"{verdict(share is not None and share <= LABELS_OF_DAGGER, [query, first['dagger']])}.")
+        same = _strategy(arms[query])[1] | {"selection": "random"}
+        for control in (a for a in random if _strategy(arms[a])[1] == same):
+            over = _over(arms[query], arms[control], "expert_labels")
+            found = "beyond the control's labels" if over is None else f"{over:+.1f} points"
+            out.append(f"- `{query}` against its random control `{control}` at equal labels: {found} (goal > 0): "
+                       f"{verdict(over is not None and over > 0, [query, control])}.")
+    for stagger in (a for a in summary if kind[a] in ("stagger", "warm_stagger") and goal.get("stagger_cost")):
+        over = _over(arms[stagger], arms[bc], "expert_cost")
+        found = "beyond BC's cost" if over is None else f"{over:+.1f} points"
+        out.append(f"- Warm-Stagger (`{stagger}`) against BC at equal expert cost: {found} (goal > 0): "
+                   f"{verdict(over is not None and over > 0, [stagger])}.")
     if summary and "final" in goal:
         best = max(summary, key=lambda a: summary[a]["final"])
         out.append(f"- The best last-round success is `{best}`'s {summary[best]['final']:.1f}% (goal ≥ "

@@ -464,23 +464,35 @@ def test_sample_spread_is_zero_for_a_deterministic_policy_and_not_for_a_diffusio
 def test_study_goals_compare_at_equal_labels_and_judge_only_complete_arms():
     study = _script("study")
 
-    def curve(arm, strategy, seed, labels, success, switches=0):
-        return [{"task": "transfer_cube", "arm": arm, "strategy": strategy, "seed": seed, "round": k,
-                 "expert_labels": n, "success_rate": p, "context_switches": switches * k}
+    def curve(arm, strategy, seed, labels, success, switches=0, task="transfer_cube"):
+        return [{"task": task, "arm": arm, "strategy": strategy, "seed": seed, "round": k, "expert_labels": n,
+                 "expert_cost": n / 5, "success_rate": p, "context_switches": switches * k}
                 for k, (n, p) in enumerate(zip(labels, success, strict=True))]
 
     rows = [*curve("bc", "bc", 0, [1000, 2000, 3000], [0.4, 0.6, 0.8]),
             *curve("hg", "hg_dagger", 0, [1000, 1500, 2000], [0.4, 0.7, 0.7], switches=10),
             *curve("lazy", "lazy_dagger:tau_auto=0.1", 0, [1000, 1100, 1300], [0.4, 0.7, 0.8], switches=2),
-            *curve("safe", "safe_dagger", 0, [1000, 1200, 1400], [0.4, 0.5, 0.5], switches=20)]
+            *curve("safe", "safe_dagger", 0, [1000, 1200, 1400], [0.4, 0.5, 0.5], switches=20),
+            *curve("beta", "dagger:beta=0.5", 0, [1000, 2000, 4000], [0.4, 0.5, 0.6]),
+            *curve("query", "lazy_dagger_query:fraction=0.2", 0, [1000, 1500, 1900], [0.4, 0.58, 0.5]),
+            *curve("query_random", "lazy_dagger_query:fraction=0.2,selection=random", 0, [1000, 1500, 2000],
+                   [0.4, 0.5, 0.6])]
     report = study.study_goals(rows)
+    # β-DAgger's 95% (57%) reached by `query` at its round 1: 500 of β-DAgger's 3000 new labels
+    assert "`query` reaches 95% of `beta`'s last-round success with 0.17× its new labels (goal ≤ 0.33×): met" in report
+    assert "`query` against its random control `query_random` at equal labels: -8.0 points (goal > 0): not met" in report
+    assert "Warm-Stagger" not in report  # asked on insertion only
+    insertion = [*curve("bc", "bc", 0, [1000, 2000], [0.1, 0.3], task="insertion"),
+                 *curve("warm", "stagger", 0, [1000, 1200], [0.1, 0.3], task="insertion")]
+    assert "Warm-Stagger (`warm`) against BC at equal expert cost: +16.0 points (goal > 0): met" in study.study_goals(
+        insertion)
     # hg at 2000 labels: 70% against BC's 60% there; lazy at 1300: 80% against BC's interpolated 46%
     assert "| hg | 0 | +10.0 | not reached | – | 20 | 70.0 |" in report
     assert "| lazy | 0 | +34.0 | 0.43× | 0.10× | 4 | 80.0 |" in report  # 1300 / 3000; (1100 - 1000) / (2000 - 1000)
     assert "| safe | 0 | +2.0 | not reached | not reached | 40 | 50.0 |" in report  # BC at 1400: 48%
     assert "the best arm, `lazy`, is +34.0 points from BC (goal ≥ +15): met" in report
     assert "reached by `lazy` with 0.43× BC's labels (goal ≤ 0.33×): not met" in report
-    assert "reached by `lazy` with 0.10× its new labels (goal ≤ 0.40×): met" in report
+    assert "(gated arms) is reached by `lazy` with 0.10× HG-DAgger's new labels (goal ≤ 0.40×): met" in report
     assert "`lazy` switches control 90% less often than `safe` (goal ≥ 40%): met" in report
     assert "`lazy`'s 80.0% (goal ≥ 95%): not met" in report
     # with a seed of BC expected but missing, nothing is judged; the numbers so far stay
