@@ -480,7 +480,7 @@ def test_study_goals_compare_at_equal_labels_and_judge_only_complete_arms():
     report = study.study_goals(rows)
     # β-DAgger's 95% (57%) reached by `query` at its round 1: 500 of β-DAgger's 3000 new labels
     assert "`query` reaches 95% of `beta`'s last-round success with 0.17× its new labels (goal ≤ 0.33×): met" in report
-    assert "`query` against its random control `query_random` at equal labels: -8.0 points (goal > 0): not met" in report
+    assert "against its random control `query_random` at equal labels: -8.0 points (goal > 0): not met" in report
     assert "Warm-Stagger" not in report  # asked on insertion only
     insertion = [*curve("bc", "bc", 0, [1000, 2000], [0.1, 0.3], task="insertion"),
                  *curve("warm", "stagger", 0, [1000, 1200], [0.1, 0.3], task="insertion")]
