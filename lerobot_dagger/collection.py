@@ -23,12 +23,13 @@ from lerobot_dagger.dataset_lock import DatasetLock
 from lerobot_dagger.errors import ConfigError, Interrupted
 from lerobot_dagger.gating.bundle import GateBundle, bundle_hash
 from lerobot_dagger.gating.frames import read_frames
+from lerobot_dagger.policy_runner import PolicyRunner
 from lerobot_dagger.provenance import INFO, INFO_BACKUP, EpisodeMeta, lerobot_tasks, read_episode_table, read_info
 from lerobot_dagger.recorder import DaggerRecorder
 from lerobot_dagger.recovery import recover
 from lerobot_dagger.rollout import RolloutSpec, iter_episodes, label_from_state
 from lerobot_dagger.schema import EXPERT_LABELED, GATE_SCORE
-from lerobot_dagger.state_queries import load_states, save_states
+from lerobot_dagger.state_queries import LearnerAgreement, load_states, save_states
 from lerobot_dagger.strategies import QueryConfig, StrategyConfig, make_strategy
 
 logger = logging.getLogger(__name__)
@@ -121,6 +122,7 @@ def _label_queries(recorder, root: Path, *, scene, collection, strategy: QueryCo
     steps = strategy.steps_per_query(_checkpoint_chunk_size(checkpoint))
     picks = strategy.select(scores, np.random.default_rng([round_index, *seeds]), steps)
     env, expert = scene.make_env(), collection.expert.make(scene.task)
+    runner = PolicyRunner(checkpoint) if strategy.release_threshold is not None else None
     ckpt_hash = checkpoint_hash(checkpoint)
     states: dict[int, list] = {}
     for pos, frame in tqdm(picks, desc=f"round {round_index} queries ({strategy.type})", unit="query"):
@@ -129,7 +131,9 @@ def _label_queries(recorder, root: Path, *, scene, collection, strategy: QueryCo
             continue
         if source not in states:
             states[source] = load_states(root, source)
-        labels = label_from_state(env, expert, states[source][frame], steps, recorder.features, scene.episode_length)
+        release = runner and LearnerAgreement(runner, strategy.release_threshold, strategy.release_window)
+        labels = label_from_state(env, expert, states[source][frame], steps, recorder.features, scene.episode_length,
+                                  release=release, max_steps=strategy.max_query_steps)
         for f in labels:
             recorder.add_frame(f)
         recorder.save_episode(EpisodeMeta(

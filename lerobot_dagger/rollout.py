@@ -168,9 +168,12 @@ def run_episode(
 _QUERY_LABEL = Decision(source=schema.ControlSource.EXPERT, labeled=True, segment=schema.Segment.CORRECTION)
 
 
-def label_from_state(env, expert, state, steps: int, features: dict[str, dict], episode_length: int) -> list[dict]:
+def label_from_state(env, expert, state, steps: int, features: dict[str, dict], episode_length: int,
+                     release=None, max_steps: int | None = None) -> list[dict]:
     """A state query's labelled segment: restore `state` (a `SimState` saved during a rollout) and let the expert act
     for up to `steps` control steps (fewer at the episode's time limit `episode_length` or if the physics diverges).
+    With `release` (called as `release(obs, label)` at every step, True once the learner would agree again: e.g.
+    `LearnerAgreement`) the segment goes on past `steps` until it says so, for `max_steps` steps at most.
 
     Returns recorder frames: the expert in control, every action its label, `segment=CORRECTION`, no learner.
     With the default expert options the first label is exactly the one the expert would have given online.
@@ -179,10 +182,11 @@ def label_from_state(env, expert, state, steps: int, features: dict[str, dict], 
     obs = sim.set_state(state)
     expert.reset()  # no delay buffer carried over from another state
     frames = []
-    for k in range(steps):
+    for k in range(max(steps, max_steps or 0) if release else steps):
         label = expert.act(sim.get_state())
         frames.append(make_frame(obs, features, _QUERY_LABEL, label, label, None))
-        if state.step + k + 1 >= episode_length:
+        released = release(obs, label) if release else True
+        if state.step + k + 1 >= episode_length or (k + 1 >= steps and released):
             break
         try:
             obs, *_ = sim.step(label)

@@ -15,9 +15,17 @@ from lerobot_dagger.config import CollectionSettings, ExpertSettings, SceneSetti
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.gating.doubt import DoubtSettings
 from lerobot_dagger.loop import run
+from lerobot_dagger.policy_runner import PolicyRunner
 from lerobot_dagger.provenance import read_episode_table
 from lerobot_dagger.rollout import label_from_state
-from lerobot_dagger.state_queries import load_states, query_count, save_states, select_top, select_uniform
+from lerobot_dagger.state_queries import (
+    LearnerAgreement,
+    load_states,
+    query_count,
+    save_states,
+    select_top,
+    select_uniform,
+)
 from lerobot_dagger.strategies import LazyDAggerQueryConfig, StaggerConfig
 
 
@@ -86,6 +94,10 @@ def test_chunk_queries_never_overlap():
     (lambda: LazyDAggerQueryConfig(doubt=DoubtSettings("ensemble")), "strategy.doubt.estimator='ensemble'"),
     (lambda: StaggerConfig(queries=0), "strategy.queries=0"),
     (lambda: StaggerConfig(label="trajectory"), "strategy.label='trajectory'"),
+    (lambda: StaggerConfig(release_threshold=0.0), "strategy.release_threshold=0.0"),
+    (lambda: StaggerConfig(label="frame", release_threshold=0.1), "strategy.release_threshold=0.1 needs label='chunk'"),
+    (lambda: LazyDAggerQueryConfig(release_threshold=0.1, release_window=0), "strategy.release_window=0"),
+    (lambda: LazyDAggerQueryConfig(release_threshold=0.1, max_query_steps=0), "strategy.max_query_steps=0"),
 ])
 def test_bad_parameters_are_refused(config, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
@@ -146,3 +158,26 @@ def test_lazy_dagger_query_labels_the_top_fraction_by_doubt_without_overlap_and_
                   round_index=1, seeds=[collection_seed(0, 1, i) for i in range(2)],
                   checkpoint=progress["checkpoints"]["0"])
     assert len(read_episode_table(out / "dataset")) == len(table)
+
+
+def test_a_released_query_goes_on_until_the_learner_agrees(tmp_path):
+    """With `release_threshold` a chunk query runs past its chunk until the round's policy agrees with the expert
+    for `release_window` steps: never at a threshold nothing meets (every query runs to `max_query_steps` or the
+    time limit), at once for one everything meets (the chunk, then the first window)."""
+    out = tmp_path / "released"
+    strategy = LazyDAggerQueryConfig(fraction=0.3, doubt=DoubtSettings(passes=2), release_threshold=1e-9,
+                                     release_window=2, max_query_steps=12)
+    run(tiny_run_config(out, strategy=strategy, eval_episodes=1))
+    _, _, queries, sources = _queries(out)
+    assert len(queries) == 3  # ⌈⌈0.3 · 40⌉ / 5⌉ queries, as without the release
+    assert queries.length.tolist() == [min(12, 20 - s["frame_index"]) for s in sources]
+    np.testing.assert_allclose(queries.expert_cost, [1.0 + 0.2 * (n - 1) for n in queries.length])
+    progress = json.loads((out / "progress.json").read_text())
+    runner = PolicyRunner(progress["checkpoints"]["0"])
+    scene = tiny_run_config(out).scene
+    env, expert = scene.make_env(), ExpertSettings().make(scene.task)
+    state = load_states(out / "dataset", int(queries.episode_index.min()) - 1)[0]  # a rollout's first state
+    agree = LearnerAgreement(runner, threshold=1e9, window=2)
+    frames = label_from_state(env, expert, state, 5, json.loads((out / "dataset/meta/info.json").read_text())[
+        "features"], scene.episode_length, release=agree, max_steps=12)
+    assert len(frames) == 5 and agree.agreeing == 5

@@ -2,13 +2,14 @@
 
 A query strategy (`stagger`, `lazy_dagger_query`) never lets the expert act or label during the rollout
 (`online_expert` False): every frame is the learner's, with its simulator state saved (`state_queries`). After the
-round's rollouts, `select(scores, rng, span)` names the states to label (no two within `span` frames of one episode, so
-no two queries' chunks overlap); each becomes a short episode of the
-round: the expert's `chunk_steps` actions from that state (`label="chunk"`, so a chunking policy trains on a whole
-chunk of targets; `chunk_steps` None = the checkpoint's `chunk_size`) or its one label (`label="frame"`, the
-chunk's other targets are padding), `segment=CORRECTION`, with `extra.query_of` naming the source episode and
-frame. Cost (`config.CostSettings`): the queried state costs `state_query`, each further frame of its chunk the
-trajectory factor.
+round's rollouts, `select(scores, rng, span)` names the states to label (no two within `span` frames of one episode,
+so no two queries' chunks overlap); each becomes a short episode of the round: the expert's `chunk_steps` actions
+from that state (`label="chunk"`, so a chunking policy trains on a whole chunk of targets; `chunk_steps` None = the
+checkpoint's `chunk_size`) or its one label (`label="frame"`, the chunk's other targets are padding),
+`segment=CORRECTION`, with `extra.query_of` naming the source episode and frame; with `release_threshold` a chunk
+query goes on until the round's policy agrees with the expert again (`state_queries.LearnerAgreement`). Cost
+(`config.CostSettings`): the queried state costs `state_query`, each further frame of its chunk the trajectory
+factor.
 """
 
 from __future__ import annotations
@@ -32,6 +33,12 @@ class QueryConfig(StrategyConfig, abc.ABC):
     label: str = "chunk"
     # Expert steps recorded per query with label="chunk"; None = the policy checkpoint's chunk_size.
     chunk_steps: int | None = None
+    # With label="chunk": go on past `chunk_steps` until the round's policy agrees with the expert again (its fresh
+    # action within this L2 distance of the label for `release_window` steps in a row; HG-DAgger's release,
+    # `state_queries.LearnerAgreement`), `max_query_steps` at most. None: a query is `chunk_steps` long.
+    release_threshold: float | None = None
+    release_window: int = 5
+    max_query_steps: int = 200
 
     @property
     def online_expert(self) -> bool:
@@ -41,6 +48,16 @@ class QueryConfig(StrategyConfig, abc.ABC):
         require(self.label in LABELS, f"strategy.label={self.label!r} is invalid; expected one of {list(LABELS)}")
         require(self.chunk_steps is None or (isinstance(self.chunk_steps, int) and self.chunk_steps >= 1),
                 f"strategy.chunk_steps={self.chunk_steps!r} is invalid; expected None or an integer >= 1")
+        require(self.release_threshold is None or (isinstance(self.release_threshold, (int, float))
+                                                    and self.release_threshold > 0),
+                f"strategy.release_threshold={self.release_threshold!r} is invalid; expected None or a distance > 0")
+        require(self.release_threshold is None or self.label == "chunk",
+                f"strategy.release_threshold={self.release_threshold!r} needs label='chunk' (a single-frame label "
+                f"has nothing to go on with), got label={self.label!r}")
+        for name in ("release_window", "max_query_steps"):
+            value = getattr(self, name)
+            require(isinstance(value, int) and value >= 1,
+                    f"strategy.{name}={value!r} is invalid; expected an integer >= 1")
 
     def steps_per_query(self, chunk_size: int) -> int:
         return 1 if self.label == "frame" else self.chunk_steps or chunk_size

@@ -2,11 +2,12 @@
 Behavior Cloning"; seed `001_fc02a16ef8b498f5.txt`).
 
 Per rollout of the current policy, one state is drawn uniformly from its visitation and labelled by the expert
-(`queries`, default 1; several are drawn so that their chunks do not overlap, `state_queries.select_uniform`). The policy is retrained after every round, i.e. every `episodes_per_round` queries, not after
-each one: retraining ACT costs minutes on CPU while a query costs milliseconds, and the loop's rounds are that
-batching (the presets' 10 rollouts per round: retrain every 10 queries). With the loop's round-0 expert
-demonstrations (BC first), this is Warm-Stagger (`warm_stagger`, the same strategy under the name the paper uses for
-it); Stagger without any offline demonstrations is not offered (the loop always starts from round-0 demos).
+(`queries`, default 1; several are drawn so that their chunks do not overlap, `state_queries.select_uniform`). The
+policy is retrained after every round, i.e. every `episodes_per_round` queries, not after each one: retraining ACT
+costs minutes on CPU while a query costs milliseconds, and the loop's rounds are that batching (the presets' 10
+rollouts per round: retrain every 10 queries). With the loop's round-0 expert demonstrations (BC first), this is
+Warm-Stagger (`warm_stagger`, the same strategy under the name the paper uses for it); Stagger without any offline
+demonstrations is not offered (the loop always starts from round-0 demos).
 """
 
 from __future__ import annotations
