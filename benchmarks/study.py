@@ -553,19 +553,20 @@ def _strategy(curve: dict[int, list[dict]]) -> tuple[str, dict[str, str]]:
     return name, dict(p.split("=", 1) for p in params.split(",") if p)
 
 
-def _over(curve: dict[int, list[dict]], other: dict[int, list[dict]], column: str) -> float | None:
-    """Points of `curve`'s last-round success over `other`'s at the same `column` value (labels or cost; `other`
-    interpolated linearly between its checkpoints), the mean over the seeds both have; None where `curve` spent more
-    than `other`'s last round on some seed."""
+def _over(curve: dict[int, list[dict]], other: dict[int, list[dict]], column: str) -> float:
+    """Points of `curve`'s success over `other`'s at the same `column` value (labels or cost): at the smaller of
+    their last-round values, each interpolated linearly between its checkpoints; the mean over the seeds both
+    have."""
     import numpy as np
+
+    def at(rows: list[dict], x: float) -> float:
+        return float(np.interp(x, [r[column] for r in rows], [r["success_rate"] for r in rows]))
 
     gaps = []
     for s in sorted(set(curve) & set(other)):
-        x, xs = curve[s][-1][column], [r[column] for r in other[s]]
-        if x > xs[-1]:
-            return None
-        gaps.append(100 * (curve[s][-1]["success_rate"] - np.interp(x, xs, [r["success_rate"] for r in other[s]])))
-    return sum(gaps) / len(gaps) if gaps else None
+        x = min(curve[s][-1][column], other[s][-1][column])
+        gaps.append(100 * (at(curve[s], x) - at(other[s], x)))
+    return sum(gaps) / len(gaps)
 
 
 def _to_reach(curve: dict[int, list[dict]], other: dict[int, list[dict]], share: float = 1.0,
@@ -596,8 +597,8 @@ def _mean(values: list[float | None]) -> float | None:
 
 
 def study_goals(rows: list[dict], expected: list[tuple[str, str, int]] | None = None) -> str:
-    """The study's questions answered from its rows, per task: a table of each arm against BC (its success at its
-    last-round labels against BC's interpolated there, the same seeds; the labels at which it first reaches BC's
+    """The study's questions answered from its rows, per task: a table of each arm against BC (its success against
+    BC's at equal labels, `_over`, the same seeds; the labels at which it first reaches BC's
     last-round success, × BC's) and, for a gated arm, HG-DAgger (the new labels at which it first reaches
     HG-DAgger's last-round success, × HG-DAgger's new labels); then each goal with its verdict. A goal is judged
     only when every `expected` seed of the arms it compares is in; before that it says "not judged yet" beside the
@@ -631,8 +632,7 @@ def study_goals(rows: list[dict], expected: list[tuple[str, str, int]] | None = 
                             "switches": np.mean([curve[s][-1]["context_switches"] for s in seeds]),
                             "final": np.mean([100 * curve[s][-1]["success_rate"] for s in seeds])}
             v = summary[arm]
-            gap = "beyond BC's labels" if v["gap"] is None else f"{v['gap']:+.1f}"
-            lines.append(f"| {arm} | {', '.join(map(str, seeds))} | {gap} | {_ratio(v['to_bc'])} | "
+            lines.append(f"| {arm} | {', '.join(map(str, seeds))} | {v['gap']:+.1f} | {_ratio(v['to_bc'])} | "
                          f"{_ratio(v['to_hg'])} | {v['switches']:.0f} | {v['final']:.1f} |")
         lines += ["", *_verdicts(task, arms, kind, first, summary, complete), ""]
     return "\n".join(lines)
@@ -650,7 +650,7 @@ def _verdicts(task: str, arms: dict, kind: dict[str, str], first: dict[str, str 
         return "met" if ok else "not met"
 
     out = []
-    gaps = {a: v["gap"] for a, v in summary.items() if v["gap"] is not None}
+    gaps = {a: v["gap"] for a, v in summary.items()}
     if gaps and "over_bc" in goal:
         best = max(gaps, key=gaps.get)
         out.append(f"- At equal labels the best arm, `{best}`, is {gaps[best]:+.1f} points from BC (goal ≥ "
@@ -677,21 +677,19 @@ def _verdicts(task: str, arms: dict, kind: dict[str, str], first: dict[str, str 
         if first["dagger"] is not None:
             dagger = arms[first["dagger"]]
             share = _mean(_to_reach(arms[query], dagger, SHARE_OF_DAGGER, new=True))
-            found = "never" if share is None else f"with {share:.2f}× its new labels"
+            found = "on no seed" if share is None else f"with {share:.2f}× its new labels"
             out.append(f"- `{query}` reaches {SHARE_OF_DAGGER:.0%} of `{first['dagger']}`'s last-round success {found} "
                        f"(goal ≤ {LABELS_OF_DAGGER:.2f}×): "
                        f"{verdict(share is not None and share <= LABELS_OF_DAGGER, [query, first['dagger']])}.")
         same = _strategy(arms[query])[1] | {"selection": "random"}
         for control in (a for a in random if _strategy(arms[a])[1] == same):
             over = _over(arms[query], arms[control], "expert_labels")
-            found = "beyond the control's labels" if over is None else f"{over:+.1f} points"
-            out.append(f"- `{query}` against its random control `{control}` at equal labels: {found} (goal > 0): "
-                       f"{verdict(over is not None and over > 0, [query, control])}.")
+            out.append(f"- `{query}` against its random control `{control}` at equal labels: {over:+.1f} points "
+                       f"(goal > 0): {verdict(over > 0, [query, control])}.")
     for stagger in (a for a in summary if kind[a] in ("stagger", "warm_stagger") and goal.get("stagger_cost")):
         over = _over(arms[stagger], arms[bc], "expert_cost")
-        found = "beyond BC's cost" if over is None else f"{over:+.1f} points"
-        out.append(f"- Warm-Stagger (`{stagger}`) against BC at equal expert cost: {found} (goal > 0): "
-                   f"{verdict(over is not None and over > 0, [stagger])}.")
+        out.append(f"- Warm-Stagger (`{stagger}`) against BC at equal expert cost: {over:+.1f} points (goal > 0): "
+                   f"{verdict(over > 0, [stagger])}.")
     if summary and "final" in goal:
         best = max(summary, key=lambda a: summary[a]["final"])
         out.append(f"- The best last-round success is `{best}`'s {summary[best]['final']:.1f}% (goal ≥ "

@@ -490,6 +490,7 @@ def test_study_goals_compare_at_equal_labels_and_judge_only_complete_arms():
     assert "| hg | 0 | +10.0 | not reached | – | 20 | 70.0 |" in report
     assert "| lazy | 0 | +34.0 | 0.43× | 0.10× | 4 | 80.0 |" in report  # 1300 / 3000; (1100 - 1000) / (2000 - 1000)
     assert "| safe | 0 | +2.0 | not reached | not reached | 40 | 50.0 |" in report  # BC at 1400: 48%
+    assert "| beta | 0 | -25.0 |" in report  # past BC's 3000 labels: both at 3000 (β-DAgger interpolated to 55%)
     assert "the best arm, `lazy`, is +34.0 points from BC (goal ≥ +15): met" in report
     assert "reached by `lazy` with 0.43× BC's labels (goal ≤ 0.33×): not met" in report
     assert "(gated arms) is reached by `lazy` with 0.10× HG-DAgger's new labels (goal ≤ 0.40×): met" in report
