@@ -37,7 +37,9 @@ class QueryConfig(StrategyConfig, abc.ABC):
     # action within this L2 distance of the label for `release_window` steps in a row; HG-DAgger's release,
     # `state_queries.LearnerAgreement`), `max_query_steps` at most. None: a query is `chunk_steps` long.
     release_threshold: float | None = None
+    # Steps in a row the round's policy must agree before a released query ends.
     release_window: int = 5
+    # The most expert steps of a released query.
     max_query_steps: int = 200
 
     @property
