@@ -27,9 +27,9 @@ from lerobot_dagger.policy_runner import PolicyRunner
 from lerobot_dagger.provenance import INFO, INFO_BACKUP, EpisodeMeta, lerobot_tasks, read_episode_table, read_info
 from lerobot_dagger.recorder import DaggerRecorder
 from lerobot_dagger.recovery import recover
-from lerobot_dagger.rollout import RolloutSpec, iter_episodes, label_from_state
+from lerobot_dagger.rollout import LearnerAgreement, RolloutSpec, iter_episodes, label_from_state
 from lerobot_dagger.schema import EXPERT_LABELED, GATE_SCORE
-from lerobot_dagger.state_queries import LearnerAgreement, load_states, save_states
+from lerobot_dagger.state_queries import load_states, save_states
 from lerobot_dagger.strategies import QueryConfig, StrategyConfig, make_strategy
 
 logger = logging.getLogger(__name__)

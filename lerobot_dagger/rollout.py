@@ -22,6 +22,7 @@ the data are identical for any N.
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import contextlib
 import logging
@@ -40,7 +41,14 @@ from lerobot_dagger.gating.bundle import GateBundle
 from lerobot_dagger.gating.doubt import DoubtEstimator
 from lerobot_dagger.gating.frames import features_of
 from lerobot_dagger.policy_runner import PolicyRunner
-from lerobot_dagger.strategies.base import Decision, StepSignals, Strategy, StrategyConfig, make_strategy
+from lerobot_dagger.strategies.base import (
+    Decision,
+    StepSignals,
+    Strategy,
+    StrategyConfig,
+    action_discrepancy,
+    make_strategy,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -193,6 +201,32 @@ def label_from_state(env, expert, state, steps: int, features: dict[str, dict], 
         except SimulationUnstableError:
             break
     return frames
+
+
+class LearnerAgreement:
+    """When a queried segment may end: once the learner (`runner`, the round's policy) agrees with the expert again,
+    its own action at the expert's state (the first of a fresh chunk) within `threshold` of the label (L2,
+    `action_discrepancy`) for `window` steps in a row: HG-DAgger's release, for labels given afterwards. A segment
+    that stopped earlier, after the expert re-opened a gripper the learner had closed and before it grasped again,
+    would teach "open" at closed-gripper states near the object. One per segment: call it at every step."""
+
+    def __init__(self, runner: PolicyRunner, threshold: float, window: int):
+        self.runner, self.threshold, self.window = runner, threshold, window
+        self.history: collections.deque = collections.deque(maxlen=runner.n_obs_steps)
+        self.agreeing = 0
+
+    def __call__(self, obs: dict, label: np.ndarray) -> bool:
+        frame = {k: v[0] for k, v in self.runner.frames(obs).items()}
+        while len(self.history) < self.history.maxlen - 1:  # the segment's first frame fills the window
+            self.history.append(frame)
+        self.history.append(frame)
+        if self.runner.n_obs_steps == 1:
+            inputs = {k: v[None] for k, v in frame.items()}
+        else:
+            inputs = {k: np.stack([h[k] for h in self.history])[None] for k in frame}
+        fresh = self.runner.first_actions(inputs)[0]
+        self.agreeing = self.agreeing + 1 if action_discrepancy(fresh, label) < self.threshold else 0
+        return self.agreeing >= self.window
 
 
 def _stats(strategy: Strategy | None) -> dict:

@@ -6,12 +6,11 @@ dataset, written atomically; LeRobot's readers ignore it). After the round's rol
 to label (`select_top`, `select_uniform`; no two queries' chunks overlap), and each chosen state is restored
 (`load_states`, bit-exact) and labelled as a human would label a replayed frame: the expert's action chunk from that
 state (`rollout.label_from_state`), recorded as its own short episode linked to its source episode and frame; with
-a release rule (`LearnerAgreement`) the expert goes on until the learner would agree with it again.
+a release rule (`rollout.LearnerAgreement`) the expert goes on until the learner would agree with it again.
 """
 
 from __future__ import annotations
 
-import collections
 import io
 import math
 from pathlib import Path
@@ -20,9 +19,7 @@ import numpy as np
 
 from lerobot_dagger.envs.aloha.sim_state import SimState
 from lerobot_dagger.errors import EpisodeNotFoundError
-from lerobot_dagger.policy_runner import PolicyRunner
 from lerobot_dagger.provenance import atomic_write_bytes
-from lerobot_dagger.strategies.base import action_discrepancy
 
 STATES_DIR = "meta/dagger_states"
 
@@ -120,28 +117,3 @@ class _Blocked:
     def free(self) -> np.ndarray:
         return np.flatnonzero(~self.mask)
 
-
-class LearnerAgreement:
-    """When a queried segment may end: once the learner (`runner`, the round's policy) agrees with the expert again,
-    its own action at the expert's state (the first of a fresh chunk) within `threshold` of the label (L2,
-    `action_discrepancy`) for `window` steps in a row: HG-DAgger's release, for labels given afterwards. A segment
-    that stopped earlier, after the expert re-opened a gripper the learner had closed and before it grasped again,
-    would teach "open" at closed-gripper states near the object. One per segment: call it at every step."""
-
-    def __init__(self, runner: PolicyRunner, threshold: float, window: int):
-        self.runner, self.threshold, self.window = runner, threshold, window
-        self.history: collections.deque = collections.deque(maxlen=runner.n_obs_steps)
-        self.agreeing = 0
-
-    def __call__(self, obs: dict, label: np.ndarray) -> bool:
-        frame = {k: v[0] for k, v in self.runner.frames(obs).items()}
-        while len(self.history) < self.history.maxlen - 1:  # the segment's first frame fills the window
-            self.history.append(frame)
-        self.history.append(frame)
-        if self.runner.n_obs_steps == 1:
-            inputs = {k: v[None] for k, v in frame.items()}
-        else:
-            inputs = {k: np.stack([h[k] for h in self.history])[None] for k in frame}
-        fresh = self.runner.first_actions(inputs)[0]
-        self.agreeing = self.agreeing + 1 if action_discrepancy(fresh, label) < self.threshold else 0
-        return self.agreeing >= self.window

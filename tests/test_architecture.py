@@ -51,11 +51,20 @@ def _imports(tree: ast.AST):
         stack.extend(ast.iter_child_nodes(node))
 
 
+def _packages_run(target: str, importer: str) -> list[str]:
+    """The packages whose `__init__` importing `target` runs first: its parents, except those `importer` is inside
+    (already being imported when it runs)."""
+    parts = target.split(".")
+    parents = [".".join(parts[:k]) for k in range(1, len(parts))]
+    return [p for p in parents if p in MODULES and not importer.startswith(p + ".")]
+
+
 def _graph() -> tuple[dict[str, set[str]], list[str]]:
     graph, private = {m: set() for m in MODULES}, []
     for name, path in MODULES.items():
         for module, names in _imports(ast.parse(path.read_text())):
             targets = [module] + [f"{module}.{n}" for n in names]
+            targets += [p for t in targets for p in _packages_run(t, name)]
             graph[name] |= {t for t in targets if t in MODULES and t != name}
             if module in MODULES and module != name:
                 private += [
@@ -102,6 +111,9 @@ def test_the_scan_sees_the_package():
     assert "lerobot_dagger.provenance" in graph["lerobot_dagger.recorder"]
     # the detector finds a planted cycle
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    # importing a package's submodule runs the package's __init__ first (a cycle through a re-exporting __init__)
+    assert "lerobot_dagger.strategies" in graph["lerobot_dagger.collection"]
+    assert "lerobot_dagger.strategies" not in graph["lerobot_dagger.strategies.stagger"]  # already running there
 
 
 def test_no_import_cycles():

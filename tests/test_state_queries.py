@@ -17,9 +17,8 @@ from lerobot_dagger.gating.doubt import DoubtSettings
 from lerobot_dagger.loop import run
 from lerobot_dagger.policy_runner import PolicyRunner
 from lerobot_dagger.provenance import read_episode_table
-from lerobot_dagger.rollout import label_from_state
+from lerobot_dagger.rollout import LearnerAgreement, label_from_state
 from lerobot_dagger.state_queries import (
-    LearnerAgreement,
     load_states,
     query_count,
     save_states,

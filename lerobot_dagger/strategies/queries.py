@@ -7,7 +7,7 @@ so no two queries' chunks overlap); each becomes a short episode of the round: t
 from that state (`label="chunk"`, so a chunking policy trains on a whole chunk of targets; `chunk_steps` None = the
 checkpoint's `chunk_size`) or its one label (`label="frame"`, the chunk's other targets are padding),
 `segment=CORRECTION`, with `extra.query_of` naming the source episode and frame; with `release_threshold` a chunk
-query goes on until the round's policy agrees with the expert again (`state_queries.LearnerAgreement`). Cost
+query goes on until the round's policy agrees with the expert again (`rollout.LearnerAgreement`). Cost
 (`config.CostSettings`): the queried state costs `state_query`, each further frame of its chunk the trajectory
 factor.
 """
@@ -35,7 +35,7 @@ class QueryConfig(StrategyConfig, abc.ABC):
     chunk_steps: int | None = None
     # With label="chunk": go on past `chunk_steps` until the round's policy agrees with the expert again (its fresh
     # action within this L2 distance of the label for `release_window` steps in a row; HG-DAgger's release,
-    # `state_queries.LearnerAgreement`), `max_query_steps` at most. None: a query is `chunk_steps` long.
+    # `rollout.LearnerAgreement`), `max_query_steps` at most. None: a query is `chunk_steps` long.
     release_threshold: float | None = None
     # Steps in a row the round's policy must agree before a released query ends.
     release_window: int = 5
