@@ -179,12 +179,14 @@ class Job:
     round0_from: str | None = None
 
     def run_config(self):
-        """The job's `RunConfig`: its preset with its seed, overrides and strategy, writing to `run_dir`."""
+        """The job's `RunConfig`: its preset with its seed, overrides and strategy, writing to `run_dir`, its round 0
+        copied from `round0_from` (as its run's `config.json` says, so that a killed job resumes)."""
         from lerobot_dagger.loop import load_config
         from lerobot_dagger.strategies import strategy_from_spec
 
         cfg = load_config(Path(self.preset), [f"--output_dir={self.run_dir}", f"--seed={self.seed}", *self.overrides])
         cfg.strategy = strategy_from_spec(self.strategy, cfg.strategy)
+        cfg.round0_from = None if self.round0_from is None else Path(self.round0_from)
         return cfg
 
     def config(self) -> dict:
@@ -310,8 +312,6 @@ def run_job(job: Job) -> list[dict]:
     cfg = job.run_config()
     set_aside_other_run(out, cfg)
     cfg.resume = out.exists()
-    if job.round0_from is not None and not cfg.resume:
-        cfg.round0_from = Path(job.round0_from)
     run(cfg)
     rows, totals = [], dict.fromkeys(("expert_steps", "context_switches", "interventions"), 0)
     settings = EvalSettings(episodes=job.reeval_episodes, num_envs=job.reeval_envs)

@@ -500,3 +500,29 @@ def test_study_goals_compare_at_equal_labels_and_judge_only_complete_arms():
     partial = study.study_goals(rows, expected=[("transfer_cube", a, s) for a in ("bc", "hg", "lazy", "safe")
                                                 for s in (0, 1)])
     assert "+34.0 points from BC (goal ≥ +15): not judged yet (seeds missing)" in partial and " met" not in partial
+
+
+def test_a_killed_arm_job_resumes_its_run_instead_of_setting_it_aside(tmp_path, monkeypatch):
+    """An arm's run starts as a copy of its shared round 0 (`round0_from` in its config.json); killed, the job's
+    config is the same, so its run stays to be resumed; a run of another strategy is set aside."""
+    import dataclasses
+
+    from lerobot_dagger.loop import save_config
+    from lerobot_dagger.strategies import HGDAggerConfig
+
+    study = _script("study")
+    monkeypatch.chdir(BENCHMARKS.parent)
+    _, jobs = study.study_jobs(study.load_study(Path("configs/study.yaml")))
+    job = dataclasses.replace(next(j for j in jobs if j.arm == "bc" and j.seed == 1), run_dir=str(tmp_path / "run"))
+    assert job.round0_from is not None
+    out = tmp_path / "run"
+    out.mkdir()
+    forked = job.run_config()
+    forked.round0_from = Path(job.round0_from)  # what the loop wrote when it forked the shared round 0
+    save_config(forked, out / "config.json")
+    study.set_aside_other_run(out, job.run_config())
+    assert (out / "config.json").exists() and not (tmp_path / "run.stale").exists()
+    other = job.run_config()
+    other.strategy = HGDAggerConfig()
+    study.set_aside_other_run(out, other)
+    assert not out.exists() and (tmp_path / "run.stale/config.json").exists()
