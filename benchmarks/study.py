@@ -458,11 +458,12 @@ def read_csv(path: Path) -> list[dict]:
                 for row in csv.DictReader(f)]
 
 
-def _by_round(rows: list[dict]) -> dict[tuple[str, str], dict[int, list[dict]]]:
-    """(task, arm) → round → the seeds' rows."""
+def _grouped(rows: list[dict], by: str) -> dict[tuple[str, str], dict[int, list[dict]]]:
+    """(task, arm) → each value of the column `by` (round, seed) → its rows, in the rows' order (a job's rows come in
+    round order)."""
     out: dict[tuple[str, str], dict[int, list[dict]]] = {}
     for r in rows:
-        out.setdefault((r["task"], r["arm"]), {}).setdefault(r["round"], []).append(r)
+        out.setdefault((r["task"], r["arm"]), {}).setdefault(r[by], []).append(r)
     return out
 
 
@@ -474,7 +475,7 @@ def plot_study(rows: list[dict], out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    grouped, written = _by_round(rows), []
+    grouped, written = _grouped(rows, "round"), []
     for task in dict.fromkeys(r["task"] for r in rows):
         fig, axes = plt.subplots(1, len(AXES), figsize=(5 * len(AXES), 4), squeeze=False)
         for ax, (column, label) in zip(axes[0], AXES.items()):
@@ -506,7 +507,7 @@ def study_table(rows: list[dict], expected: list[tuple[str, str, int]] | None = 
     the `expected` (task, arm, seed) jobs, those without rows."""
     lines = ["| task | arm | seeds | success by round, mean over seeds (%) | expert labels | expert cost | "
              "context switches | last round per seed (%) |", "|---|---|---|---|---|---|---|---|"]
-    for (task, arm), rounds in _by_round(rows).items():
+    for (task, arm), rounds in _grouped(rows, "round").items():
         by_round = " → ".join(f"{100 * sum(r['success_rate'] for r in rounds[k]) / len(rounds[k]):.1f}"
                               for k in sorted(rounds))
         last = sorted(rounds[max(rounds)], key=lambda r: r["seed"])
@@ -537,20 +538,6 @@ GOALS = {"transfer_cube": {"over_bc": 15, "final": 95}, "insertion": {"over_bc":
 #: of its success. Fewer context switches of LazyDAgger than SafeDAgger.
 LABELS_OF_BC, LABELS_OF_HG, LABELS_OF_DAGGER, SHARE_OF_DAGGER, FEWER_SWITCHES = 1 / 3, 0.40, 1 / 3, 0.95, 0.40
 GATED = ("ensemble_dagger", "safe_dagger", "lazy_dagger", "thrifty_dagger")
-
-
-def _curves(rows: list[dict]) -> dict[tuple[str, str], dict[int, list[dict]]]:
-    """(task, arm) → seed → its rows in round order."""
-    out: dict[tuple[str, str], dict[int, list[dict]]] = {}
-    for r in sorted(rows, key=lambda r: r["round"]):
-        out.setdefault((r["task"], r["arm"]), {}).setdefault(r["seed"], []).append(r)
-    return out
-
-
-def _strategy(curve: dict[int, list[dict]]) -> tuple[str, dict[str, str]]:
-    """An arm's strategy as (type, {field: value}), from its `name:field=value,...` spec."""
-    name, _, params = next(iter(curve.values()))[0]["strategy"].partition(":")
-    return name, dict(p.split("=", 1) for p in params.split(",") if p)
 
 
 def _over(curve: dict[int, list[dict]], other: dict[int, list[dict]], column: str) -> float:
@@ -606,11 +593,14 @@ def study_goals(rows: list[dict], expected: list[tuple[str, str, int]] | None = 
     `lazy_dagger_query` and its `selection=random` control, `stagger`)."""
     import numpy as np
 
-    curves, lines = _curves(rows), []
+    from lerobot_dagger.strategies import strategy_from_spec
+
+    curves, lines = _grouped(rows, "seed"), []
     expected = expected or [(t, a, s) for (t, a), c in curves.items() for s in c]
     for task in dict.fromkeys(r["task"] for r in rows):
         arms = {arm: c for (t, arm), c in curves.items() if t == task}
-        kind = {arm: _strategy(c)[0] for arm, c in arms.items()}
+        strategy = {arm: strategy_from_spec(next(iter(c.values()))[0]["strategy"]) for arm, c in arms.items()}
+        kind = {arm: cfg.type for arm, cfg in strategy.items()}
         first = {k: next((a for a in arms if kind[a] == k), None) for k in ("bc", "hg_dagger", "dagger")}
         if first["bc"] is None:
             continue
@@ -634,15 +624,18 @@ def study_goals(rows: list[dict], expected: list[tuple[str, str, int]] | None = 
             v = summary[arm]
             lines.append(f"| {arm} | {', '.join(map(str, seeds))} | {v['gap']:+.1f} | {_ratio(v['to_bc'])} | "
                          f"{_ratio(v['to_hg'])} | {v['switches']:.0f} | {v['final']:.1f} |")
-        lines += ["", *_verdicts(task, arms, kind, first, summary, complete), ""]
+        lines += ["", *_verdicts(task, arms, strategy, first, summary, complete), ""]
     return "\n".join(lines)
 
 
-def _verdicts(task: str, arms: dict, kind: dict[str, str], first: dict[str, str | None], summary: dict[str, dict],
+def _verdicts(task: str, arms: dict, strategy: dict, first: dict[str, str | None], summary: dict[str, dict],
               complete: set[str]) -> list[str]:
-    """One line per goal of `task` that its arms can answer: the best arm's number, the target, met / not met /
-    not judged yet."""
+    """One line per goal of `task` that its arms (`strategy`: each one's parsed strategy config) can answer: the best
+    arm's number, the target, met / not met / not judged yet."""
+    import dataclasses
+
     goal, bc = GOALS.get(task, {}), first["bc"]
+    kind = {arm: cfg.type for arm, cfg in strategy.items()}
 
     def verdict(ok: bool, compared: list[str]) -> str:
         if not all(a in complete for a in [*compared, bc]):
@@ -672,7 +665,7 @@ def _verdicts(task: str, arms: dict, kind: dict[str, str], first: dict[str, str 
             fewer = 1 - summary[lazy]["switches"] / summary[safe]["switches"]
             out.append(f"- `{lazy}` switches control {fewer:.0%} less often than `{safe}` (goal ≥ "
                        f"{FEWER_SWITCHES:.0%}): {verdict(fewer >= FEWER_SWITCHES, [lazy, safe])}.")
-    random = {a for a in arms if kind[a] == "lazy_dagger_query" and _strategy(arms[a])[1].get("selection") == "random"}
+    random = {a for a in arms if kind[a] == "lazy_dagger_query" and strategy[a].selection == "random"}
     for query in (a for a in summary if kind[a] == "lazy_dagger_query" and a not in random):
         if first["dagger"] is not None:
             dagger = arms[first["dagger"]]
@@ -681,8 +674,8 @@ def _verdicts(task: str, arms: dict, kind: dict[str, str], first: dict[str, str 
             out.append(f"- `{query}` reaches {SHARE_OF_DAGGER:.0%} of `{first['dagger']}`'s last-round success {found} "
                        f"(goal ≤ {LABELS_OF_DAGGER:.2f}×): "
                        f"{verdict(share is not None and share <= LABELS_OF_DAGGER, [query, first['dagger']])}.")
-        same = _strategy(arms[query])[1] | {"selection": "random"}
-        for control in (a for a in random if _strategy(arms[a])[1] == same):
+        same = dataclasses.replace(strategy[query], selection="random")
+        for control in (a for a in random if strategy[a] == same):
             over = _over(arms[query], arms[control], "expert_labels")
             out.append(f"- `{query}` against its random control `{control}` at equal labels: {over:+.1f} points "
                        f"(goal > 0): {verdict(over > 0, [query, control])}.")
