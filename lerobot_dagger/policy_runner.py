@@ -127,12 +127,16 @@ class PolicyRunner:
         rows = window_rows(episode, self.n_obs_steps)
         return {k: v[rows] for k, v in inputs.items()}
 
-    def act(self, obs: dict) -> np.ndarray:
-        """(14,) float32 action for one env observation (gym-aloha keys), the next of the episode."""
+    def observe(self, obs: dict) -> None:
+        """Append one env observation to the episode's history (what `window()` then reads) without acting."""
         frame = {k: v[0] for k, v in self.frames(obs).items()}
         while len(self._history) < self.n_obs_steps - 1:  # an episode's first frame fills its window
             self._history.append(frame)
         self._history.append(frame)
+
+    def act(self, obs: dict) -> np.ndarray:
+        """(14,) float32 action for one env observation (gym-aloha keys), the next of the episode."""
+        self.observe(obs)
         if not self._own_queue:
             with self._torch.inference_mode():
                 action = self.postprocessor(self.policy.select_action(self.preprocessor(self._tensors(self.window()))))

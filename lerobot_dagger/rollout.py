@@ -22,7 +22,6 @@ the data are identical for any N.
 
 from __future__ import annotations
 
-import collections
 import concurrent.futures
 import contextlib
 import logging
@@ -212,19 +211,12 @@ class LearnerAgreement:
 
     def __init__(self, runner: PolicyRunner, threshold: float, window: int):
         self.runner, self.threshold, self.window = runner, threshold, window
-        self.history: collections.deque = collections.deque(maxlen=runner.n_obs_steps)
+        runner.reset()  # the segment is the runner's episode: its observation window starts here
         self.agreeing = 0
 
     def __call__(self, obs: dict, label: np.ndarray) -> bool:
-        frame = {k: v[0] for k, v in self.runner.frames(obs).items()}
-        while len(self.history) < self.history.maxlen - 1:  # the segment's first frame fills the window
-            self.history.append(frame)
-        self.history.append(frame)
-        if self.runner.n_obs_steps == 1:
-            inputs = {k: v[None] for k, v in frame.items()}
-        else:
-            inputs = {k: np.stack([h[k] for h in self.history])[None] for k in frame}
-        fresh = self.runner.first_actions(inputs)[0]
+        self.runner.observe(obs)
+        fresh = self.runner.first_actions(self.runner.window())[0]
         self.agreeing = self.agreeing + 1 if action_discrepancy(fresh, label) < self.threshold else 0
         return self.agreeing >= self.window
 
