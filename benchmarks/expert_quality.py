@@ -19,7 +19,7 @@ What it measures, per task (real physics, no rendering, one process):
    every expert variant recovers from the same handed-over states (an expert variant that also perturbed would
    be measured on states of its own making).
    A handed-over state counts as unrecoverable, decided from that state alone, when an object is off the table or
-   out of both arms' reach (centre outside x ∈ [-0.3, 0.3], y ∈ [0.25, 0.75], or below the table top), or still
+   out of both arms' reach (`envs.aloha.tasks.objects_within_reach`, the rule the state queries skip by), or still
    flying, falling or sliding there (faster than FLIGHT_SPEED) and comes to rest out of reach (physics run on from a
    copy of the state with the arms holding their last command, until every object is slower than FLIGHT_SPEED or
    for SETTLE_STEPS at most), the perturbation made the physics unstable, or it drove the
@@ -48,7 +48,8 @@ import numpy as np
 from tqdm import tqdm
 
 from lerobot_dagger.envs import EPISODE_LENGTH, TASKS, make_env, make_expert
-from lerobot_dagger.envs.aloha.robot import START_ARM_POSE
+from lerobot_dagger.envs.aloha.robot import N_ARM_QPOS, START_ARM_POSE
+from lerobot_dagger.envs.aloha.tasks import objects_within_reach
 
 #: Perturbation families (see the module docstring): steps range and expert-noise std (None: random targets).
 FAMILIES = {"noisy_expert": ((50, 150), 0.25), "random_targets": ((50, 150), None), "early_noise": ((50, 100), 0.1)}
@@ -92,14 +93,6 @@ def run_expert(env, expert, steps, times=None) -> tuple[bool, int, int]:
         if info["is_success"]:
             return True, outside, t + 1
     return False, outside, steps
-
-
-def objects_reachable(qpos: np.ndarray, n_objects: int) -> bool:
-    for i in range(n_objects):
-        x, y, z = qpos[16 + 7 * i : 19 + 7 * i]
-        if not (-0.3 <= x <= 0.3 and 0.25 <= y <= 0.75 and z > -0.01):
-            return False
-    return True
 
 
 def settled_qpos(env, n_objects: int) -> np.ndarray | None:
@@ -165,10 +158,10 @@ def perturb(env, perturber, seed: int, family: str) -> tuple[str, int]:
     except RuntimeError:  # unstable physics (the env raises on bad qacc)
         return "unstable", steps
     n_objects = u.task.env_state_dim // 7  # one free-joint pose (7 values) per object
-    if not objects_reachable(u.data.qpos, n_objects):
+    if not objects_within_reach(u.data.qpos[N_ARM_QPOS:]):
         return "out_of_reach", steps
     rest = settled_qpos(env, n_objects)
-    if rest is not None and not objects_reachable(rest, n_objects):
+    if rest is not None and not objects_within_reach(rest[N_ARM_QPOS:]):
         return "thrown", steps
     if physically_impossible(u.model, u.data):
         return "impossible", steps

@@ -29,7 +29,7 @@ from lerobot_dagger.recorder import DaggerRecorder
 from lerobot_dagger.recovery import recover
 from lerobot_dagger.rollout import LearnerAgreement, RolloutSpec, iter_episodes, label_from_state
 from lerobot_dagger.schema import EXPERT_LABELED, GATE_SCORE
-from lerobot_dagger.state_queries import load_states, save_states
+from lerobot_dagger.state_queries import load_states, recoverable, save_states
 from lerobot_dagger.strategies import QueryConfig, StrategyConfig, make_strategy
 
 logger = logging.getLogger(__name__)
@@ -119,18 +119,20 @@ def _label_queries(recorder, root: Path, *, scene, collection, strategy: QueryCo
     frames = read_frames(root, rollouts["episode_index"].tolist(), [GATE_SCORE])
     scores = [np.stack(g[GATE_SCORE].to_numpy()).reshape(-1) for _, g in frames.groupby("episode_index", sort=False)]
     order = frames["episode_index"].drop_duplicates().tolist()
+    states = {int(e): load_states(root, int(e)) for e in order}
+    eligible = [recoverable(states[int(e)]) for e in order]
+    if (lost := sum(int((~e).sum()) for e in eligible)):
+        logger.info("round %d: %d of %d visited states have an object out of reach and are not queried", round_index,
+                    lost, sum(len(e) for e in eligible))
     steps = strategy.steps_per_query(_checkpoint_chunk_size(checkpoint))
-    picks = strategy.select(scores, np.random.default_rng([round_index, *seeds]), steps)
+    picks = strategy.select(scores, eligible, np.random.default_rng([round_index, *seeds]), steps)
     env, expert = scene.make_env(), collection.expert.make(scene.task)
     runner = PolicyRunner(checkpoint) if strategy.release_threshold is not None else None
     ckpt_hash = checkpoint_hash(checkpoint)
-    states: dict[int, list] = {}
     for pos, frame in tqdm(picks, desc=f"round {round_index} queries ({strategy.type})", unit="query"):
         source = int(order[pos])
         if (source, frame) in done:
             continue
-        if source not in states:
-            states[source] = load_states(root, source)
         release = runner and LearnerAgreement(runner, strategy.release_threshold, strategy.release_window)
         labels = label_from_state(env, expert, states[source][frame], steps, recorder.features, scene.episode_length,
                                   release=release, max_steps=strategy.max_query_steps)

@@ -35,6 +35,7 @@ import numpy as np
 
 from lerobot_dagger import schema
 from lerobot_dagger.config import ExpertSettings, SceneSettings
+from lerobot_dagger.envs.aloha.tasks import objects_within_reach
 from lerobot_dagger.errors import ConfigError, SimulationUnstableError
 from lerobot_dagger.gating.bundle import GateBundle
 from lerobot_dagger.gating.doubt import DoubtEstimator
@@ -177,9 +178,11 @@ _QUERY_LABEL = Decision(source=schema.ControlSource.EXPERT, labeled=True, segmen
 
 def label_from_state(env, expert, state, steps: int, features: dict[str, dict], episode_length: int,
                      release=None, max_steps: int | None = None) -> list[dict]:
-    """A state query's labelled segment: restore `state` (a `SimState` saved during a rollout) and let the expert act
-    for up to `steps` control steps (fewer at the episode's time limit `episode_length` or if the physics diverges).
-    With `release` (called as `release(obs, label)` at every step, True once the learner would agree again: e.g.
+    """A state query's labelled segment: restore `state` (a `SimState` saved during a rollout, one the expert can
+    recover: `state_queries.recoverable`) and let the expert act for up to `steps` control steps (fewer at the
+    episode's time limit `episode_length`, if the physics diverges, or before a state where an object has left the
+    arms' reach, `tasks.objects_within_reach`: its motion there labels nothing it could achieve). With `release`
+    (called as `release(obs, label)` at every step, True once the learner would agree again: e.g.
     `LearnerAgreement`) the segment goes on past `steps` until it says so, for `max_steps` steps at most.
 
     Returns recorder frames: the expert in control, every action its label, `segment=CORRECTION`, no learner.
@@ -190,7 +193,10 @@ def label_from_state(env, expert, state, steps: int, features: dict[str, dict], 
     expert.reset()  # no delay buffer carried over from another state
     frames = []
     for k in range(max(steps, max_steps or 0) if release else steps):
-        label = expert.act(sim.get_state())
+        current = sim.get_state()
+        if not objects_within_reach(current.environment_state):
+            break
+        label = expert.act(current)
         frames.append(make_frame(obs, features, _QUERY_LABEL, label, label, None))
         released = release(obs, label) if release else True
         if state.step + k + 1 >= episode_length or (k + 1 >= steps and released):

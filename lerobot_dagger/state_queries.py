@@ -3,10 +3,11 @@
 The label-budget strategies (`stagger`, `lazy_dagger_query`) roll the learner out alone; the simulator state before
 every frame's action is saved with the episode (`save_states`: `meta/dagger_states/episode_XXXXXX.npz` in the
 dataset, written atomically; LeRobot's readers ignore it). After the round's rollouts, the strategy picks the states
-to label (`select_top`, `select_uniform`; no two queries' chunks overlap), and each chosen state is restored
-(`load_states`, bit-exact) and labelled as a human would label a replayed frame: the expert's action chunk from that
-state (`rollout.label_from_state`), recorded as its own short episode linked to its source episode and frame; with
-a release rule (`rollout.LearnerAgreement`) the expert goes on until the learner would agree with it again.
+to label among the `recoverable` ones (`select_top`, `select_uniform`; no two queries' chunks overlap), and each
+chosen state is restored (`load_states`, bit-exact) and labelled as a human would label a replayed frame: the
+expert's action chunk from that state (`rollout.label_from_state`, ending before a state it cannot recover),
+recorded as its own short episode linked to its source episode and frame; with a release rule
+(`rollout.LearnerAgreement`) the expert goes on until the learner would agree with it again.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_dagger.envs.aloha.sim_state import SimState
+from lerobot_dagger.envs.aloha.tasks import objects_within_reach
 from lerobot_dagger.errors import EpisodeNotFoundError
 from lerobot_dagger.provenance import atomic_write_bytes
 
@@ -82,20 +84,35 @@ def select_top(scores: list[np.ndarray], fraction: float, span: int = 1) -> list
     return picks
 
 
-def select_uniform(lengths: list[int], count: int, rng: np.random.Generator, span: int = 1) -> list[tuple[int, int]]:
-    """`count` (episode position, frame) drawn uniformly over all frames of episodes of `lengths`, no two of one
-    episode within `span` frames (`select_top`'s rule; fewer when the episodes cannot hold `count`). Draws that
-    fall inside a chosen query's span are drawn again from the frames still free."""
-    owner = np.concatenate([np.full(n, i) for i, n in enumerate(lengths)]) if lengths else np.zeros(0, int)
-    frame = np.concatenate([np.arange(n) for n in lengths]) if lengths else np.zeros(0, int)
+def select_uniform(eligible: list[np.ndarray], count: int, rng: np.random.Generator,
+                   span: int = 1) -> list[tuple[int, int]]:
+    """`count` (episode position, frame) drawn uniformly over the frames where `eligible` (one (T_i,) bool array per
+    episode) is True, no two of one episode within `span` frames (`select_top`'s rule; fewer when the eligible frames
+    cannot hold `count`). Frames are drawn from all those still free; a draw that is not eligible, or falls inside a
+    chosen query's span, is drawn again from the frames still free (so the draws are those of an all-eligible round
+    whenever none lands on an ineligible frame)."""
+    owner = np.concatenate([np.full(len(e), i) for i, e in enumerate(eligible)]) if eligible else np.zeros(0, int)
+    frame = np.concatenate([np.arange(len(e)) for e in eligible]) if eligible else np.zeros(0, int)
+    ok = np.concatenate([np.asarray(e, bool) for e in eligible]) if eligible else np.zeros(0, bool)
     blocked = _Blocked(owner, span)
     picks: list[tuple[int, int]] = []
     while len(picks) < count and (free := blocked.free()).size:
         for i in free[rng.choice(free.size, size=min(count - len(picks), free.size), replace=False)]:
-            if not blocked.taken(i):
+            if blocked.taken(i):
+                continue
+            if ok[i]:
                 blocked.take(i)
                 picks.append((int(owner[i]), int(frame[i])))
+            else:
+                blocked.mask[i] = True  # never drawn again
     return picks
+
+
+def recoverable(states: list[SimState]) -> np.ndarray:
+    """(T,) bool: which of an episode's saved states the expert can label, those with every object within the
+    arms' reach (`envs.aloha.tasks.objects_within_reach`); a query at any other state would record the expert's
+    futile motion as labels."""
+    return np.array([objects_within_reach(s.environment_state) for s in states], bool)
 
 
 class _Blocked:

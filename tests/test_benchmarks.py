@@ -17,6 +17,7 @@ from fixtures import data_frames, insertion_expert, tiny_gated_strategy, tiny_ru
 
 from lerobot_dagger.config import SceneSettings, TrainSettings
 from lerobot_dagger.envs import make_env, make_expert
+from lerobot_dagger.envs.aloha.tasks import objects_within_reach
 from lerobot_dagger.loop import run, save_config
 from lerobot_dagger.policies.residual.base_checkpoint import file_hashes
 from lerobot_dagger.provenance import read_episode_table
@@ -108,10 +109,10 @@ def test_expert_quality_counts_an_object_thrown_out_of_reach_as_unrecoverable():
     env.reset(seed=17)
     assert quality.perturb(env, perturber, 17, "early_noise") == ("thrown", 87)
     u = env.unwrapped
-    assert quality.objects_reachable(u.data.qpos, 2) and u.get_state().step == 87  # in reach at hand-over
+    assert objects_within_reach(u.data.qpos[16:]) and u.get_state().step == 87  # in reach at hand-over
     for _ in range(150):  # with the expert acting, it comes to rest out of reach (x -0.34) within 3 s
         env.step(expert.act(u.get_state()))
-    assert not quality.objects_reachable(u.data.qpos, 2)
+    assert not objects_within_reach(u.data.qpos[16:])
     env.reset(seed=68)  # a socket knocked aside but at rest: recoverable
     assert quality.perturb(env, perturber, 68, "early_noise") == ("ok", 74)
     env.close()
@@ -127,11 +128,11 @@ def test_expert_quality_lets_a_tumbling_object_come_to_rest_before_judging_its_r
     straight = insertion_expert(far_reach=False, waist_push=False)
     assert quality.perturb(env, straight, 168, "early_noise") == ("thrown", 69)
     u = env.unwrapped
-    assert quality.objects_reachable(u.data.qpos, 2)
+    assert objects_within_reach(u.data.qpos[16:])
     data = mujoco.MjData(u.model)
     mujoco.mj_copyData(data, u.model, u.data)
     mujoco.mj_step(u.model, data, 50 * u.n_substeps)
-    assert quality.objects_reachable(data.qpos, 2) and np.linalg.norm(data.qvel[22:25]) > quality.FLIGHT_SPEED
+    assert objects_within_reach(data.qpos[16:]) and np.linalg.norm(data.qvel[22:25]) > quality.FLIGHT_SPEED
     env.close()
 
 

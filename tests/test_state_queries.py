@@ -12,6 +12,7 @@ from fixtures import data_frames, tiny_run_config
 
 from lerobot_dagger import schema
 from lerobot_dagger.config import CollectionSettings, ExpertSettings, SceneSettings
+from lerobot_dagger.envs.aloha.sim_state import SimState
 from lerobot_dagger.errors import ConfigError
 from lerobot_dagger.gating.doubt import DoubtSettings
 from lerobot_dagger.loop import run
@@ -21,6 +22,7 @@ from lerobot_dagger.rollout import LearnerAgreement, label_from_state
 from lerobot_dagger.state_queries import (
     load_states,
     query_count,
+    recoverable,
     save_states,
     select_top,
     select_uniform,
@@ -60,8 +62,70 @@ def test_selections():
     assert select_top(scores, 0.3) == [(1, 1), (0, 1), (1, 0)]  # ⌈0.3 · 7⌉ = 3 highest, NaN never
     assert query_count(7, 1.0) == 7 and query_count(7, 0.01) == 1 and query_count(0, 0.5) == 0
     assert query_count(40, 0.3, span=5) == 3 and query_count(40, 0.01, span=5) == 1
-    picks = select_uniform([3, 4], 5, np.random.default_rng(0))
+    picks = select_uniform([np.ones(3, bool), np.ones(4, bool)], 5, np.random.default_rng(0))
     assert len(set(picks)) == 5 and all(f < (3, 4)[e] for e, f in picks)
+
+
+def test_states_the_expert_cannot_recover_are_never_queried():
+    scores = [np.array([0.1, 0.9, 0.8]), np.array([0.5, 0.95, 0.2, 0.3])]
+    eligible = [np.array([True, False, True]), np.array([True, False, True, True])]
+    rng = np.random.default_rng
+    doubt = LazyDAggerQueryConfig(fraction=3 / 7)
+    assert doubt.select(scores, eligible, rng(0), 1) == [(0, 2), (1, 0), (1, 3)]  # the two best are out of reach
+    assert doubt.select(scores, [np.ones(3, bool), np.ones(4, bool)], rng(0), 1) == select_top(scores, 3 / 7)
+    for seed in range(10):
+        for config in (LazyDAggerQueryConfig(fraction=5 / 7, selection="random"), StaggerConfig(queries=2)):
+            picks = config.select(scores, eligible, rng(seed), 1)
+            assert picks and all(eligible[e][f] for e, f in picks)
+        # the draws of the old unmasked rule whenever none of them lands out of reach (records made then stay valid)
+        before = _unmasked_uniform([3, 4], 2, rng(seed), 2)
+        if all(eligible[e][f] for e, f in before):
+            assert select_uniform(eligible, 2, rng(seed), 2) == before
+        assert select_uniform([np.ones(3, bool), np.ones(4, bool)], 4, rng(seed), 2) == _unmasked_uniform(
+            [3, 4], 4, rng(seed), 2)
+    assert select_uniform([np.zeros(5, bool)], 2, rng(0)) == []
+
+
+def _unmasked_uniform(lengths, count, rng, span):
+    # select_uniform as it was before eligibility masks (commit 38a7cc3)
+    owner = np.concatenate([np.full(n, i) for i, n in enumerate(lengths)])
+    frame = np.concatenate([np.arange(n) for n in lengths])
+    mask, picks = np.zeros(len(owner), bool), []
+    while len(picks) < count and (free := np.flatnonzero(~mask)).size:
+        for i in free[rng.choice(free.size, size=min(count - len(picks), free.size), replace=False)]:
+            if not mask[i]:
+                near = np.arange(max(0, i - span + 1), min(len(mask), i + span))
+                mask[near[owner[near] == owner[i]]] = True
+                picks.append((int(owner[i]), int(frame[i])))
+    return picks
+
+
+def _cube_state(env, x: float, vx: float = 0.0):
+    """A transfer-cube state with the cube's centre at `x` (m), sliding along +x at `vx` (m/s)."""
+    import mujoco
+
+    u = env.unwrapped
+    env.reset(seed=0)
+    u.data.qpos[16:19] = [x, 0.5, 0.02]
+    u.data.qvel[16] = vx
+    mujoco.mj_forward(u.model, u.data)
+    return u.get_state()
+
+
+def test_a_query_segment_ends_before_a_state_the_expert_cannot_recover():
+    scene = SceneSettings(task="transfer_cube", episode_length=60)
+    env, expert, features = scene.make_env(), ExpertSettings().make("transfer_cube"), scene.features()
+    away = _cube_state(env, 0.35)
+    assert not recoverable([away])[0] and label_from_state(env, expert, away, 10, features, 60) == []
+    sliding = _cube_state(env, 0.27, vx=3.0)  # still in reach, leaving it within a few control steps
+    assert recoverable([sliding])[0]
+    frames = label_from_state(env, expert, sliding, 10, features, 60)
+    assert 1 <= len(frames) < 10
+    env.unwrapped.set_state(sliding)  # replaying the labels: every labelled state in reach, the next one not
+    for f in frames:
+        assert recoverable([env.unwrapped.get_state()])[0]
+        env.step(f[schema.EXPERT_ACTION].astype(np.float64))
+    assert not recoverable([env.unwrapped.get_state()])[0]
 
 
 def test_chunk_queries_never_overlap():
@@ -77,13 +141,13 @@ def test_chunk_queries_never_overlap():
     assert select_top([doubt, other], 0.4, span=5)[3:] == [(0, 3), (1, 0)]  # then the lone peak, then the rest
     for seed in range(20):
         lengths = [23, 7, 40]
-        picks = select_uniform(lengths, 9, np.random.default_rng(seed), span=5)
+        picks = select_uniform([np.ones(n, bool) for n in lengths], 9, np.random.default_rng(seed), span=5)
         assert len(picks) == 9 and all(f < lengths[e] for e, f in picks)
         for e in range(3):
             frames = sorted(f for p, f in picks if p == e)
             assert all(b - a >= 5 for a, b in zip(frames, frames[1:]))
     # more queries than the episodes can hold without overlap: as many as fit, none overlapping
-    assert len(select_uniform([10], 5, np.random.default_rng(0), span=5)) == 2
+    assert len(select_uniform([np.ones(10, bool)], 5, np.random.default_rng(0), span=5)) == 2
 
 
 @pytest.mark.parametrize(("config", "field"), [
@@ -157,6 +221,19 @@ def test_lazy_dagger_query_labels_the_top_fraction_by_doubt_without_overlap_and_
                   round_index=1, seeds=[collection_seed(0, 1, i) for i in range(2)],
                   checkpoint=progress["checkpoints"]["0"])
     assert len(read_episode_table(out / "dataset")) == len(table)
+    # The rollout with the most queries, its cube moved out of reach at every saved state (as if pushed off the
+    # table): collecting the round again queries none of its states, and the next-best states of the others instead.
+    worst = max(sorted({s["episode_index"] for s in sources}), key=[s["episode_index"] for s in sources].count)
+    away = [SimState(st.task, st.step, np.r_[st.qpos[:16], 0.5, st.qpos[17:]], st.qvel, st.physics)
+            for st in load_states(out / "dataset", worst)]
+    save_states(out / "dataset", worst, away)
+    collect_round(out / "dataset", scene=cfg.scene, collection=CollectionSettings(), strategy=cfg.strategy,
+                  round_index=1, seeds=[collection_seed(0, 1, i) for i in range(2)],
+                  checkpoint=progress["checkpoints"]["0"])
+    _, _, _, after = _queries(out)
+    added = {(s["episode_index"], s["frame_index"]) for s in after} - chosen
+    others = [k for k in expected if k[0] != worst]
+    assert added and added == set(others[: len(sources)]) - chosen
 
 
 def test_a_released_query_goes_on_until_the_learner_agrees(tmp_path):

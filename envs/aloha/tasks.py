@@ -15,6 +15,12 @@ import numpy as np
 #: Highest reward stage; reaching it is success.
 MAX_REWARD_STAGE = 4
 
+#: The table area (x, y in metres) where the arms can still reach an object, and the lowest z (m) of an object's
+#: centre still on the table: an object outside it (pushed off the table or beyond the arms) cannot be recovered.
+REACH_X = (-0.3, 0.3)
+REACH_Y = (0.25, 0.75)
+REACH_MIN_Z = -0.01
+
 LEFT_FINGER = "vx300s_left/10_left_gripper_finger"
 RIGHT_FINGER = "vx300s_right/10_right_gripper_finger"
 
@@ -29,6 +35,16 @@ def _contact_pairs(model: mujoco.MjModel, data: mujoco.MjData) -> set[tuple[str,
         )
         for g1, g2 in zip(con.geom1[: data.ncon], con.geom2[: data.ncon], strict=True)
     }
+
+
+def objects_within_reach(env_state: np.ndarray) -> bool:
+    """Whether every object of `env_state` ((7 · n,) object poses x, y, z, qw, qx, qy, qz, as
+    `SimState.environment_state`) lies on the table within the arms' reach (`REACH_X`, `REACH_Y`, above
+    `REACH_MIN_Z`); the scripted experts cannot recover a state where one does not."""
+    poses = np.asarray(env_state, np.float64).reshape(-1, 7)
+    x, y, z = poses[:, 0], poses[:, 1], poses[:, 2]
+    inside = (REACH_X[0] <= x) & (x <= REACH_X[1]) & (REACH_Y[0] <= y) & (y <= REACH_Y[1]) & (z > REACH_MIN_Z)
+    return bool(inside.all())
 
 
 @dataclass(frozen=True)

@@ -8,12 +8,15 @@ with `label="chunk"` (a query labels the expert's `chunk_steps` steps from its s
 chunk_steps⌉ states of highest doubt whose chunks do not overlap (`state_queries.select_top`); or as many drawn
 uniformly (`selection="random"`, the control the paper compares against). Without the no-overlap rule a doubtful
 stretch of frames would be labelled chunk_steps times over, swamping the aggregate (20× the round's frames at α = 0.2
-and 20-step chunks).
+and 20-step chunks). States the expert cannot recover (an object out of the arms' reach) are never queried
+(`state_queries.recoverable`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from lerobot_dagger.gating.doubt import DoubtSettings
 from lerobot_dagger.state_queries import query_count, select_top, select_uniform
@@ -46,11 +49,11 @@ class LazyDAggerQueryConfig(QueryConfig):
         require(self.doubt.estimator == "mc_dropout", f"strategy.doubt.estimator={self.doubt.estimator!r} is not "
                 "supported here; expected 'mc_dropout' (the ensemble's members are trained for gated strategies)")
 
-    def select(self, scores, rng, span):
+    def select(self, scores, eligible, rng, span):
         if self.selection == "doubt":
-            return select_top(scores, self.fraction, span)
-        lengths = [len(s) for s in scores]
-        return select_uniform(lengths, query_count(sum(lengths), self.fraction, span), rng, span)
+            return select_top([np.where(e, s, np.nan) for s, e in zip(scores, eligible, strict=True)],
+                              self.fraction, span)
+        return select_uniform(eligible, query_count(sum(len(s) for s in scores), self.fraction, span), rng, span)
 
 
 @register_strategy(LazyDAggerQueryConfig)

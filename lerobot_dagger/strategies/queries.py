@@ -2,8 +2,9 @@
 
 A query strategy (`stagger`, `lazy_dagger_query`) never lets the expert act or label during the rollout
 (`online_expert` False): every frame is the learner's, with its simulator state saved (`state_queries`). After the
-round's rollouts, `select(scores, rng, span)` names the states to label (no two within `span` frames of one episode,
-so no two queries' chunks overlap); each becomes a short episode of the round: the expert's `chunk_steps` actions
+round's rollouts, `select(scores, eligible, rng, span)` names the states to label among the eligible ones (those
+the expert can recover, `state_queries.recoverable`; no two within `span` frames of one episode, so no two queries'
+chunks overlap); each becomes a short episode of the round: the expert's `chunk_steps` actions
 from that state (`label="chunk"`, so a chunking policy trains on a whole chunk of targets; `chunk_steps` None = the
 checkpoint's `chunk_size`) or its one label (`label="frame"`, the chunk's other targets are padding),
 `segment=CORRECTION`, with `extra.query_of` naming the source episode and frame; with `release_threshold` a chunk
@@ -65,9 +66,11 @@ class QueryConfig(StrategyConfig, abc.ABC):
         return 1 if self.label == "frame" else self.chunk_steps or chunk_size
 
     @abc.abstractmethod
-    def select(self, scores: list[np.ndarray], rng: np.random.Generator, span: int) -> list[tuple[int, int]]:
+    def select(self, scores: list[np.ndarray], eligible: list[np.ndarray], rng: np.random.Generator,
+               span: int) -> list[tuple[int, int]]:
         """(episode position, frame) of the states to label, from the round's per-frame `gate_score`s (one (T_i,)
-        array per rollout episode, in seed order); `span` = `steps_per_query`, the frames each query labels."""
+        array per rollout episode, in seed order), only where `eligible` ((T_i,) bool each) is True; `span` =
+        `steps_per_query`, the frames each query labels."""
 
 
 class QueryStrategy(Strategy):

@@ -30,10 +30,10 @@ class StaggerConfig(QueryConfig):
         require(isinstance(self.queries, int) and self.queries >= 1,
                 f"strategy.queries={self.queries!r} is invalid; expected an integer >= 1")
 
-    def select(self, scores, rng, span):
+    def select(self, scores, eligible, rng, span):
         picks = []
-        for i, s in enumerate(scores):
-            picks += [(i, frame) for _, frame in select_uniform([len(s)], self.queries, rng, span)]
+        for i, e in enumerate(eligible):
+            picks += [(i, frame) for _, frame in select_uniform([e], self.queries, rng, span)]
         return picks
 
 
