@@ -104,7 +104,7 @@ def select_uniform(eligible: list[np.ndarray], count: int, rng: np.random.Genera
                 blocked.take(i)
                 picks.append((int(owner[i]), int(frame[i])))
             else:
-                blocked.mask[i] = True  # never drawn again
+                blocked.exclude(i)
     return picks
 
 
@@ -130,6 +130,10 @@ class _Blocked:
         lo, hi = max(0, i - self.span + 1), min(len(self.mask), i + self.span)
         near = np.arange(lo, hi)
         self.mask[near[self.owner[near] == self.owner[i]]] = True
+
+    def exclude(self, i: int) -> None:
+        """Frame `i` alone is never chosen (an ineligible draw), its neighbours stay free."""
+        self.mask[i] = True
 
     def free(self) -> np.ndarray:
         return np.flatnonzero(~self.mask)
