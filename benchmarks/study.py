@@ -468,7 +468,8 @@ def _grouped(rows: list[dict], by: str) -> dict[tuple[str, str], dict[int, list[
 
 
 def plot_study(rows: list[dict], out: Path) -> list[Path]:
-    """One PNG per task: success against each of `AXES`, a line per arm (mean over seeds, band lowest-highest)."""
+    """One PNG per task: success against each of `AXES`, a line per arm (mean over its seeds, band lowest-highest),
+    each arm its own colour and marker, the legend naming its seeds."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -476,23 +477,27 @@ def plot_study(rows: list[dict], out: Path) -> list[Path]:
     import numpy as np
 
     grouped, written = _grouped(rows, "round"), []
+    seeds_of = {key: sorted(by_seed) for key, by_seed in _grouped(rows, "seed").items()}
     for task in dict.fromkeys(r["task"] for r in rows):
-        fig, axes = plt.subplots(1, len(AXES), figsize=(5 * len(AXES), 4), squeeze=False)
+        arms = [arm for t, arm in grouped if t == task]
+        colours = plt.get_cmap("tab20" if len(arms) > 10 else "tab10")
+        fig, axes = plt.subplots(1, len(AXES), figsize=(5 * len(AXES) + 2.5, 4), squeeze=False)
         for ax, (column, label) in zip(axes[0], AXES.items()):
-            for (t, arm), rounds in grouped.items():
-                if t != task:
-                    continue
+            for i, arm in enumerate(arms):
+                rounds = grouped[(task, arm)]
                 x = [np.mean([r[column] for r in rounds[k]]) for k in sorted(rounds)]
                 y = [[100 * r["success_rate"] for r in rounds[k]] for k in sorted(rounds)]
-                line, = ax.plot(x, [np.mean(v) for v in y], marker="o", label=arm)
-                ax.fill_between(x, [min(v) for v in y], [max(v) for v in y], color=line.get_color(), alpha=0.15)
+                seeds = ", ".join(map(str, seeds_of[(task, arm)]))
+                colour = colours(i % colours.N)
+                ax.plot(x, [np.mean(v) for v in y], marker="os^vDP*X"[i % 8], color=colour,
+                        label=f"{arm} (seeds {seeds})")
+                ax.fill_between(x, [min(v) for v in y], [max(v) for v in y], color=colour, alpha=0.12)
             ax.set_xlabel(label)
             ax.set_ylabel("success on held-out seeds (%)")
             ax.set_ylim(0, 100)
             ax.grid(alpha=0.3)
-        axes[0][0].legend(fontsize=8)
-        seeds = sorted({r["seed"] for r in rows if r["task"] == task})
-        fig.suptitle(f"{task}: mean over seeds {seeds}, band from the lowest to the highest seed")
+        axes[0][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+        fig.suptitle(f"{task}: mean over each arm's seeds, band from its lowest to its highest seed")
         fig.tight_layout()
         path = out / f"study_{task}.png"
         fig.savefig(path, dpi=110)
