@@ -227,7 +227,8 @@ def collect_round(
                 round=round_index, strategy=strategy.type, strategy_params=params, checkpoint_path=checkpoint,
                 checkpoint_hash=ckpt_hash, seed=result.seed, success=result.success,
                 expert_cost=cost.cost(sum(bool(f[EXPERT_LABELED][0]) for f in result.frames)),
-                extra={**({"unstable": True} if result.unstable else {}), **gate_extra,
+                extra={**({"unstable": True} if result.unstable else {}),
+                       **({"out_of_reach": True} if result.out_of_reach else {}), **gate_extra,
                        **({"gate_stats": result.strategy_stats} if result.strategy_stats else {})},
             ))
             if result.states:

@@ -67,6 +67,9 @@ class EpisodeResult:
     #: The simulation diverged (e.g. a learner commanded violent jumps): the episode ended at that step (a failure
     #: unless it had already succeeded, during post-success steps).
     unstable: bool = False
+    #: An object left the arms' reach before success (`tasks.objects_within_reach`: off the table or beyond the
+    #: arms): the episode ended there, a failure no one can recover.
+    out_of_reach: bool = False
     #: The strategy's own counters of the episode (`Strategy.episode_stats`).
     strategy_stats: dict = field(default_factory=dict)
     #: The simulator state before each frame's action (`SimState`, one per frame) when the strategy queries states
@@ -108,7 +111,10 @@ def run_episode(
     """Roll out one episode from `env.reset(seed=seed)`.
 
     The episode ends at truncation (the env's time limit), or `post_success_steps` steps after the first success
-    (0: at it), whatever the task state in between; `EpisodeResult.success` says whether success was reached.
+    (0: at it), whatever the task state in between, or, before success, at the first state with an object out of
+    the arms' reach (`EpisodeResult.out_of_reach`): nothing done from there can succeed, its labels would be the
+    expert's futile motion, and a cube falling off the table would stretch the normalization statistics of
+    `observation.environment_state` a hundredfold. `EpisodeResult.success` says whether success was reached.
 
     Args:
         strategy: decides each step; None runs the learner alone (evaluation: no expert queries).
@@ -169,6 +175,9 @@ def run_episode(
         # The env terminates on success (`_terminated`); past the first success only the post-success budget counts.
         if truncated or (success_step is not None and t - success_step >= post_success_steps):
             break
+        if success_step is None and not objects_within_reach(sim.get_state().environment_state):
+            return EpisodeResult(seed=seed, success=False, length=t, frames=frames, max_reward_stage=stage,
+                                 out_of_reach=True, strategy_stats=_stats(strategy), states=states)
     return EpisodeResult(seed=seed, success=success_step is not None, length=t, frames=frames, max_reward_stage=stage,
                          strategy_stats=_stats(strategy), states=states)
 

@@ -148,6 +148,41 @@ def test_unstable_simulation_ends_the_episode_not_the_run(tmp_path, monkeypatch)
     assert make_strategy(BCConfig(), 0)  # the module stays usable afterwards
 
 
+def test_an_object_leaving_reach_ends_the_episode_before_any_frame_there():
+    """The cube sent sliding off the table's edge (a real push: its velocity set after reset) while the arms hold
+    their start pose: the episode ends at the first state with the cube out of reach, as a failure, and none of its
+    frames has the cube there (a cube falling off the table would stretch the normalization statistics)."""
+    import gymnasium as gym
+    import mujoco
+
+    from lerobot_dagger.envs.aloha.robot import START_ARM_POSE
+    from lerobot_dagger.envs.aloha.tasks import objects_within_reach
+
+    class Pushed(gym.Wrapper):
+        def reset(self, **kwargs):
+            obs, info = self.env.reset(**kwargs)
+            u = self.env.unwrapped
+            u.data.qvel[16] = 3.0  # m/s along +x, towards the edge at x = 0.3
+            mujoco.mj_forward(u.model, u.data)
+            return obs, info
+
+    class Still:  # holds the start pose
+        def reset(self):
+            pass
+
+        def act(self, obs):
+            return np.r_[START_ARM_POSE[:6], 1.0, START_ARM_POSE[8:14], 1.0].astype(np.float32)
+
+    env = Pushed(SceneSettings(episode_length=400).make_env())
+    result = run_episode(env, 0, strategy=None, policy=Still(), features=STATE_FEATURES)
+    assert result.out_of_reach and not result.success and not result.unstable
+    assert 0 < result.length < 50 and len(result.frames) == result.length
+    assert all(objects_within_reach(f[schema.OBS_ENV_STATE]) for f in result.frames)
+    assert not objects_within_reach(env.unwrapped.get_state().environment_state)
+    undisturbed = run_episode(SceneSettings(episode_length=60).make_env(), 0, strategy=None, policy=Still())
+    assert not undisturbed.out_of_reach and undisturbed.length == 60
+
+
 def test_collection_goes_on_after_success():
     """Demos record `post_success_steps` past the first success (the handover's closing grip gets labels);
     the same episode without that budget ends at the success step; never past episode_length. (Evaluation, which
