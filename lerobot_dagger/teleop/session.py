@@ -30,6 +30,7 @@ from lerobot_dagger import schema
 from lerobot_dagger.checkpoints import checkpoint_hash
 from lerobot_dagger.collection import FPS
 from lerobot_dagger.config import CollectionSettings, CostSettings, SceneSettings, TeleopSettings
+from lerobot_dagger.envs.aloha.tasks import objects_within_reach
 from lerobot_dagger.errors import ConfigError, Interrupted
 from lerobot_dagger.policy_runner import PolicyRunner
 from lerobot_dagger.provenance import EpisodeMeta
@@ -104,7 +105,8 @@ def run_teleop(
             report.saved.append(recorder.save_episode(EpisodeMeta(
                 round=round_index, strategy="teleop", strategy_params=params, checkpoint_path=str(checkpoint),
                 checkpoint_hash=ckpt_hash, seed=seed, success=success if mark is None else mark == "success",
-                expert_cost=cost.cost(labels), extra={"mark": mark, "sim_success": success, "device": device.name},
+                expert_cost=cost.cost(labels), extra={"mark": mark, "sim_success": success, "device": device.name,
+                                                      **({"out_of_reach": True} if outcome == "out_of_reach" else {})},
             )))
             report.marks.append(mark)
     except KeyboardInterrupt:
@@ -116,8 +118,9 @@ def run_teleop(
 
 
 def _episode(env, policy, arms, device, recorder, seed, collection, teleop, live, viewer, pace):
-    """One episode; returns (outcome: "saved" | "rerecord" | "discard" | "stop", mark or None, sim success, the
-    number of human-labelled frames)."""
+    """One episode; returns (outcome: "saved" | "out_of_reach" | "rerecord" | "discard" | "stop", mark or None, sim
+    success, the number of human-labelled frames). "out_of_reach": saved, ended before success at the first state with
+    an object out of the arms' reach (as `rollout.run_episode` ends it)."""
     obs, _ = env.reset(seed=seed)
     policy.reset()
     commanded = np.asarray(obs["agent_pos"], dtype=np.float32)
@@ -171,6 +174,9 @@ def _episode(env, policy, arms, device, recorder, seed, collection, teleop, live
         pace.wait()
         if truncated or (success_step is not None and t - success_step >= collection.post_success_steps):
             return _end(live, "saved", None, success_step is not None, labels)
+        if success_step is None and not objects_within_reach(env.unwrapped.get_state().environment_state):
+            logger.info("seed %d: an object left the arms' reach at step %d; the episode ends, saved", seed, t)
+            return _end(live, "out_of_reach", None, False, labels)
 
 
 def _end(live, outcome, mark, success, labels):
