@@ -8,6 +8,8 @@ from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
 
+import gymnasium as gym
+import mujoco
 import numpy as np
 import pandas as pd
 import torch
@@ -30,6 +32,19 @@ def insertion_expert(*, far_reach: bool = True, waist_push: bool = True, **optio
     if not waist_push:
         expert._waist_push = lambda arm, plan, tool_pos, joints: joints
     return expert
+
+
+class CubePushedOffTable(gym.Wrapper):
+    """A transfer-cube scene whose cube is sent sliding after every reset, a real push: its free joint's velocity set
+    to 3 m/s along +x (then `mj_forward`), towards the table's edge at x = 0.3, so that it leaves the arms' reach
+    within 50 steps whatever the arms do."""
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        u = self.env.unwrapped
+        u.data.qvel[16] = 3.0  # the cube's free joint follows the two arms' 16 joint velocities
+        mujoco.mj_forward(u.model, u.data)
+        return obs, info
 
 
 # ----------------------------------------------------------------------------------- real env frames, datasets

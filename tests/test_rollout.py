@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from fixtures import STATE_FEATURES, tiny_run_config
+from fixtures import STATE_FEATURES, CubePushedOffTable, tiny_run_config
 
 from lerobot_dagger import schema
 from lerobot_dagger.config import CollectionSettings, ExpertSettings, SceneSettings
@@ -152,19 +152,8 @@ def test_an_object_leaving_reach_ends_the_episode_before_any_frame_there():
     """The cube sent sliding off the table's edge (a real push: its velocity set after reset) while the arms hold
     their start pose: the episode ends at the first state with the cube out of reach, as a failure, and none of its
     frames has the cube there (a cube falling off the table would stretch the normalization statistics)."""
-    import gymnasium as gym
-    import mujoco
-
     from lerobot_dagger.envs.aloha.robot import START_ARM_POSE
     from lerobot_dagger.envs.aloha.tasks import objects_within_reach
-
-    class Pushed(gym.Wrapper):
-        def reset(self, **kwargs):
-            obs, info = self.env.reset(**kwargs)
-            u = self.env.unwrapped
-            u.data.qvel[16] = 3.0  # m/s along +x, towards the edge at x = 0.3
-            mujoco.mj_forward(u.model, u.data)
-            return obs, info
 
     class Still:  # holds the start pose
         def reset(self):
@@ -173,7 +162,7 @@ def test_an_object_leaving_reach_ends_the_episode_before_any_frame_there():
         def act(self, obs):
             return np.r_[START_ARM_POSE[:6], 1.0, START_ARM_POSE[8:14], 1.0].astype(np.float32)
 
-    env = Pushed(SceneSettings(episode_length=400).make_env())
+    env = CubePushedOffTable(SceneSettings(episode_length=400).make_env())
     result = run_episode(env, 0, strategy=None, policy=Still(), features=STATE_FEATURES)
     assert result.out_of_reach and not result.success and not result.unstable
     assert 0 < result.length < 50 and len(result.frames) == result.length

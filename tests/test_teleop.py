@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fixtures import data_frames, foreign_dataset, load_stock, tiny_run_config
+from fixtures import CubePushedOffTable, data_frames, foreign_dataset, load_stock, tiny_run_config
 
 from lerobot_dagger import cli, schema
 from lerobot_dagger.collection import collection_seed
@@ -95,24 +95,13 @@ def test_a_scripted_session_records_what_the_events_say(checkpoint, tmp_path, ca
 def test_a_session_ends_the_episode_when_an_object_leaves_reach(checkpoint, tmp_path, monkeypatch):
     """The cube sent sliding off the table after reset (a real push): the episode is saved up to the state before it
     left the arms' reach, as a failure flagged `out_of_reach`, as the loop's rollouts end."""
-    import gymnasium as gym
-    import mujoco
-
     from lerobot_dagger.config import SceneSettings
     from lerobot_dagger.envs.aloha.tasks import objects_within_reach
-
-    class Pushed(gym.Wrapper):
-        def reset(self, **kwargs):
-            obs, info = self.env.reset(**kwargs)
-            u = self.env.unwrapped
-            u.data.qvel[16] = 3.0  # m/s along +x, towards the table's edge at x = 0.3
-            mujoco.mj_forward(u.model, u.data)
-            return obs, info
 
     root = tmp_path / "ds"
     assert cli.main(["record-demos", f"--root={root}", "--episodes=1", f"--scene.episode_length={LENGTH}"]) == 0
     make_env = SceneSettings.make_env
-    monkeypatch.setattr(SceneSettings, "make_env", lambda self: Pushed(make_env(self)))
+    monkeypatch.setattr(SceneSettings, "make_env", lambda self: CubePushedOffTable(make_env(self)))
     assert _teleop(root, checkpoint, [], tmp_path, "--episodes=1") == 0
     episode = read_episode_table(root).iloc[-1]
     assert json.loads(episode["extra"]).get("out_of_reach") is True and not bool(episode["success"])
