@@ -1,6 +1,6 @@
 # The data-efficiency study (benchmarks/study.py): every (task, arm, seed) is one job of `lerobot-dagger run`
 # from the task's CPU preset, in the low-data regime (10 demos, then 4 rounds of 10 episodes), every checkpoint
-# re-evaluated on the same 200 held-out seeds. 2 tasks x 13 arms x 3 seeds = 78 jobs.
+# re-evaluated on the same 200 held-out seeds. 2 tasks x 14 arms x 3 seeds = 84 jobs.
 output_dir: outputs/study
 # finished jobs' records and the CSV, plots and table made from them, committed: the study accumulates across
 # machines and sessions
@@ -24,6 +24,8 @@ arms:
   - {name: lazy_dagger_query, strategy: "lazy_dagger_query:fraction=0.2"}
   # its control: as many states drawn uniformly (DADAgger's comparison)
   - {name: lazy_dagger_query_random, strategy: "lazy_dagger_query:fraction=0.2,selection=random"}
+  # the same doubtful states, each stretch queried from where its doubt starts, not at its peak (README: "Where they land")
+  - {name: lazy_dagger_query_onset, strategy: "lazy_dagger_query:fraction=0.2,selection=doubt_onset"}
   # its queries labelled until the round's policy agrees again (HG-DAgger's preset release: within 0.1 for 5 steps)
   - {name: lazy_dagger_query_release, strategy: "lazy_dagger_query:fraction=0.2,release_threshold=0.1,release_window=5"}
   # Warm-Stagger: the loop's round-0 demonstrations come first (`warm_stagger` names the same strategy, so no arm of its own)

@@ -84,6 +84,33 @@ def select_top(scores: list[np.ndarray], fraction: float, span: int = 1) -> list
     return picks
 
 
+def select_onsets(scores: list[np.ndarray], fraction: float, span: int = 1) -> list[tuple[int, int]]:
+    """(episode position, frame) of `query_count(N, fraction, span)` queries that start where doubt starts.
+
+    The doubtful frames are `select_top`'s ⌈fraction · N⌉ highest-scoring ones (NaN never); each episode's are
+    covered in time order by queries of `span` frames, each starting at the first doubtful frame its episode's
+    earlier queries leave uncovered: the first query of a doubtful stretch is at its onset, not at its peak.
+    Queries are taken by their rank in their episode (every episode's first, then every second, ...), within a rank
+    by descending score at the query's frame (ties: the earlier episode), until the count is reached. Queries of one
+    episode are at least `span` apart, so their chunks never overlap."""
+    flat = np.concatenate([np.asarray(s, np.float64) for s in scores]) if scores else np.zeros(0)
+    finite = np.flatnonzero(np.isfinite(flat))
+    labels = min(len(flat), max(1, math.ceil(fraction * len(flat)))) if len(flat) else 0
+    doubtful = np.zeros(len(flat), bool)
+    doubtful[finite[np.argsort(-flat[finite], kind="stable")][:labels]] = True
+    candidates, start = [], 0
+    for e, episode_scores in enumerate(scores):
+        frames = np.flatnonzero(doubtful[start:start + len(episode_scores)])
+        start += len(episode_scores)
+        covered, rank = 0, 0
+        for f in frames:
+            if f >= covered:
+                candidates.append((rank, -float(episode_scores[f]), e, int(f)))
+                rank, covered = rank + 1, f + span
+    candidates.sort()
+    return [(e, f) for _, _, e, f in candidates[:query_count(len(flat), fraction, span)]]
+
+
 def select_uniform(eligible: list[np.ndarray], count: int, rng: np.random.Generator,
                    span: int = 1) -> list[tuple[int, int]]:
     """`count` (episode position, frame) drawn uniformly over the frames where `eligible` (one (T_i,) bool array per

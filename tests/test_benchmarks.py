@@ -96,6 +96,42 @@ def test_residual_benchmark_arms_share_the_data_rows_and_plot(tmp_path, capsys):
     assert (out / "residual_2.png").stat().st_size > 0
     assert "overhead" in capsys.readouterr().out
 
+    headroom = _script("residual_headroom")
+    assert headroom.main(["--run", str(out / "finetune"), "--eval-episodes", "2", "--out", str(tmp_path / "h")]) == 0
+    oracle = [json.loads(line) for line in (tmp_path / "h" / "residual_headroom_2.jsonl").read_text().splitlines()]
+    assert [r["variant"] for r in oracle] == list(headroom.VARIANTS)
+    assert all(r["n_eval_episodes"] == 2 and r["base"] == rows[0]["checkpoint"] for r in oracle)
+    replan = json.loads((out / "finetune" / "base_replan" / "config.json").read_text())
+    assert replan["n_action_steps"] == oracle[0]["horizon"]  # the composite's schedule, on a copy of the base
+    assert (tmp_path / "h" / "residual_headroom_2.png").stat().st_size > 0
+
+
+def test_residual_headroom_corrections_are_the_clipped_capped_and_halved_expert_delta():
+    headroom = _script("residual_headroom")
+    bound = np.r_[np.full(6, 0.05), 0.2, np.full(6, 0.05), 0.2]
+    label, action = np.linspace(-1, 1, 14), np.zeros(14)
+    np.testing.assert_allclose(headroom.correction("push", label, action, bound, 0.4), np.clip(label, -bound, bound))
+    capped = headroom.correction("capped", label, action, bound, 0.4)
+    assert np.all(np.abs(capped) < 0.4) and np.all(np.sign(capped) == np.sign(label))
+    np.testing.assert_allclose(capped[6], 0.4 * np.tanh(label[6] / 0.4))
+    np.testing.assert_allclose(headroom.correction("half", label, action, bound, 0.4), capped / 2)
+
+
+def test_query_locations_names_each_query_s_source_rollout_and_frame(tmp_path, capsys):
+    from lerobot_dagger.strategies import StaggerConfig
+
+    out = tmp_path / "stagger"
+    run(tiny_run_config(out, strategy=StaggerConfig(), eval_episodes=1))
+    table = read_episode_table(out / "dataset")
+    sources = [json.loads(e)["query_of"] for e in table.extra if e and "query_of" in json.loads(e)]
+    summary = _script("query_locations").query_locations(out)
+    assert summary["queries"] == len(sources) == 2  # one per rollout
+    failed = [not table.set_index("episode_index").success[s["episode_index"]] for s in sources]
+    assert summary["from_failed_rollouts"] == np.mean(failed)
+    assert summary["median_frame"] == np.median([s["frame_index"] for s in sources])
+    assert summary["frames_lt_100"] == 1.0  # 20-step rollouts
+    assert _script("query_locations").main([str(out)]) == 0 and str(out) in capsys.readouterr().out
+
 
 def test_expert_quality_counts_an_object_thrown_out_of_reach_as_unrecoverable():
     """Early noise on insertion seed 17 flings the socket: at hand-over it is above the table and within reach,

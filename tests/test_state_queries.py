@@ -24,6 +24,7 @@ from lerobot_dagger.state_queries import (
     query_count,
     recoverable,
     save_states,
+    select_onsets,
     select_top,
     select_uniform,
 )
@@ -73,6 +74,8 @@ def test_states_the_expert_cannot_recover_are_never_queried():
     doubt = LazyDAggerQueryConfig(fraction=3 / 7)
     assert doubt.select(scores, eligible, rng(0), 1) == [(0, 2), (1, 0), (1, 3)]  # the two best are out of reach
     assert doubt.select(scores, [np.ones(3, bool), np.ones(4, bool)], rng(0), 1) == select_top(scores, 3 / 7)
+    onset = LazyDAggerQueryConfig(fraction=3 / 7, selection="doubt_onset")
+    assert onset.select(scores, eligible, rng(0), 1) == [(0, 2), (1, 0), (1, 3)]  # the same states, never out of reach
     for seed in range(10):
         for config in (LazyDAggerQueryConfig(fraction=5 / 7, selection="random"), StaggerConfig(queries=2)):
             picks = config.select(scores, eligible, rng(seed), 1)
@@ -257,3 +260,27 @@ def test_a_released_query_goes_on_until_the_learner_agrees(tmp_path):
     frames = label_from_state(env, expert, state, 5, json.loads((out / "dataset/meta/info.json").read_text())[
         "features"], scene.episode_length, release=agree, max_steps=12)
     assert len(frames) == 5 and agree.agreeing == 5
+
+
+def test_onset_queries_start_where_doubt_starts():
+    # A stretch whose doubt rises to its peak at frame 19: the top-doubt query starts at the peak, the onset query at
+    # frame 10, where the stretch begins, and the stretch's next uncovered frame (15) is the episode's second query.
+    rising = np.zeros(40)
+    rising[10:20] = np.linspace(0.5, 1.0, 10)
+    lone = np.zeros(40)
+    lone[30] = 0.8
+    fraction = 11 / 80  # the 11 doubtful frames: the stretch and the lone peak; ⌈11 / 5⌉ = 3 queries
+    assert select_top([rising, lone], fraction, span=5) == [(0, 19), (1, 30), (0, 14)]
+    # every episode's first query (by score at it: the lone peak's 0.8 before the onset's 0.5), then the second
+    assert select_onsets([rising, lone], fraction, span=5) == [(1, 30), (0, 10), (0, 15)]
+    assert select_onsets([rising, lone], 2 / 80, span=5) == [(0, 18)]  # doubtful: frames 18, 19; one query, at 18
+    assert select_onsets([rising, lone], 1.0, span=5)[:2] == [(0, 0), (1, 0)]  # all doubtful: every episode from 0
+    assert select_onsets([np.full(4, np.nan)], 0.5) == [] and select_onsets([], 0.5) == []
+    for seed in range(20):  # never overlapping, never NaN, the budget exactly where the frames allow
+        rng = np.random.default_rng(seed)
+        scores = [np.where(rng.random(n) < 0.2, np.nan, rng.random(n)) for n in (23, 7, 40)]
+        picks = select_onsets(scores, 0.3, span=4)
+        assert len(picks) <= query_count(70, 0.3, span=4) and all(np.isfinite(scores[e][f]) for e, f in picks)
+        for e in range(3):
+            frames = sorted(f for i, f in picks if i == e)
+            assert all(b - a >= 4 for a, b in zip(frames, frames[1:], strict=False))

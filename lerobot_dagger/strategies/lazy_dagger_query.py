@@ -6,10 +6,13 @@ The learner rolls out alone; at every visited state its doubt U(s) is computed f
 visited states' worth of labels are asked for: with `label="frame"` the ⌈`fraction` · N⌉ states of highest doubt,
 with `label="chunk"` (a query labels the expert's `chunk_steps` steps from its state) ⌈⌈`fraction` · N⌉ /
 chunk_steps⌉ states of highest doubt whose chunks do not overlap (`state_queries.select_top`); or as many drawn
-uniformly (`selection="random"`, the control the paper compares against). Without the no-overlap rule a doubtful
-stretch of frames would be labelled chunk_steps times over, swamping the aggregate (20× the round's frames at α = 0.2
-and 20-step chunks). States the expert cannot recover (an object out of the arms' reach) are never queried
-(`state_queries.recoverable`).
+uniformly (`selection="random"`, the control the paper compares against). `selection="doubt_onset"` labels the same
+doubtful states but queries each stretch of them from its first frame (`state_queries.select_onsets`): in the
+study the highest doubt comes after the learner has already lost the cube, so top-doubt chunks teach re-grasps at
+states the next policy should not reach (README, "lazy_dagger_query against its random control"). Without the
+no-overlap rule a doubtful stretch of frames would be labelled chunk_steps times over, swamping the aggregate (20×
+the round's frames at α = 0.2 and 20-step chunks). States the expert cannot recover (an object out of the arms'
+reach) are never queried (`state_queries.recoverable`).
 """
 
 from __future__ import annotations
@@ -19,11 +22,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lerobot_dagger.gating.doubt import DoubtSettings
-from lerobot_dagger.state_queries import query_count, select_top, select_uniform
+from lerobot_dagger.state_queries import query_count, select_onsets, select_top, select_uniform
 from lerobot_dagger.strategies.base import StrategyConfig, register_strategy, require
 from lerobot_dagger.strategies.queries import QueryConfig, QueryStrategy
 
-SELECTIONS = ("doubt", "random")
+SELECTIONS = ("doubt", "doubt_onset", "random")
 
 
 @StrategyConfig.register_subclass("lazy_dagger_query")
@@ -31,7 +34,8 @@ SELECTIONS = ("doubt", "random")
 class LazyDAggerQueryConfig(QueryConfig):
     # α: the fraction of the round's visited states that are labelled, in (0, 1].
     fraction: float = 0.2
-    # "doubt": the states of highest MC-dropout doubt; "random": as many drawn uniformly (the control).
+    # "doubt": the states of highest MC-dropout doubt; "doubt_onset": the same doubtful states, each stretch of them
+    # queried from where it starts (`state_queries.select_onsets`); "random": as many drawn uniformly (the control).
     selection: str = "doubt"
     doubt: DoubtSettings = field(default_factory=DoubtSettings)
 
@@ -50,9 +54,10 @@ class LazyDAggerQueryConfig(QueryConfig):
                 "supported here; expected 'mc_dropout' (the ensemble's members are trained for gated strategies)")
 
     def select(self, scores, eligible, rng, span):
-        if self.selection == "doubt":
-            return select_top([np.where(e, s, np.nan) for s, e in zip(scores, eligible, strict=True)],
-                              self.fraction, span)
+        if self.selection != "random":
+            masked = [np.where(e, s, np.nan) for s, e in zip(scores, eligible, strict=True)]
+            pick = select_top if self.selection == "doubt" else select_onsets
+            return pick(masked, self.fraction, span)
         return select_uniform(eligible, query_count(sum(len(s) for s in scores), self.fraction, span), rng, span)
 
 
