@@ -167,6 +167,13 @@ def main(argv: list[str] | None = None) -> int:
 
 def plot(rows: list[dict], png: Path, args) -> Path:
     """Success with its Wilson interval per policy, as a bar chart."""
+    return success_bars([r["policy"] for r in rows], rows, png, ["#999", "#bbb", "#4c72b0", "#dd8452", "#55a868"],
+                        f"success ({args.eval_episodes} held-out seeds)",
+                        f"{args.config_path.name}: {args.demos} demos + {args.episodes} corrective episodes")
+
+
+def success_bars(names: list[str], rows: list[dict], png: Path, colors: list[str], ylabel: str, title: str) -> Path:
+    """A bar per row (`success_rate` with its Wilson interval `success_ci_low` / `_high`), named `names`."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -175,13 +182,13 @@ def plot(rows: list[dict], png: Path, args) -> Path:
     fig, ax = plt.subplots(figsize=(7, 3.6))
     x = range(len(rows))
     rate = [r["success_rate"] for r in rows]
-    err = [[r["success_rate"] - r["success_ci_low"] for r in rows], [r["success_ci_high"] - r["success_rate"]
-                                                                     for r in rows]]
-    ax.bar(x, rate, yerr=err, capsize=4, color=["#999", "#bbb", "#4c72b0", "#dd8452", "#55a868"][: len(rows)])
-    ax.set_xticks(list(x), [r["policy"] for r in rows], rotation=15, ha="right", fontsize=8)
+    err = [[r["success_rate"] - r["success_ci_low"] for r in rows],
+           [r["success_ci_high"] - r["success_rate"] for r in rows]]
+    ax.bar(x, rate, yerr=err, capsize=4, color=colors[: len(rows)])
+    ax.set_xticks(list(x), names, rotation=20, ha="right", fontsize=8)
     ax.set_ylim(0, 1)
-    ax.set_ylabel(f"success ({args.eval_episodes} held-out seeds)")
-    ax.set_title(f"{args.config_path.name}: {args.demos} demos + {args.episodes} corrective episodes", fontsize=9)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(png, dpi=120)
     plt.close(fig)

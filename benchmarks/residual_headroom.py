@@ -38,7 +38,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 sys.path.insert(0, str(Path(__file__).parent))
-from residual import replanning_copy  # noqa: E402  (a sibling benchmark: the base at the composite's schedule)
+from residual import replanning_copy, success_bars  # noqa: E402  (a sibling benchmark's helpers)
 
 # name → (re-plan every H, correction kind, held for the chunk)
 VARIANTS = {
@@ -139,25 +139,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def plot(rows: list[dict], png: Path, run: Path) -> Path:
     """Success with its Wilson interval per variant, as a bar chart."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 3.6))
-    x = range(len(rows))
-    rate = [r["success_rate"] for r in rows]
-    err = [[r["success_rate"] - r["success_ci_low"] for r in rows],
-           [r["success_ci_high"] - r["success_rate"] for r in rows]]
-    ax.bar(x, rate, yerr=err, capsize=4, color=["#999", "#bbb"] + ["#55a868"] * (len(rows) - 2))
-    ax.set_xticks(list(x), [r["variant"] for r in rows], rotation=20, ha="right", fontsize=8)
-    ax.set_ylim(0, 1)
-    ax.set_ylabel(f"success ({rows[0]['n_eval_episodes']} held-out seeds)")
-    ax.set_title(f"oracle residuals on the base of {run}", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(png, dpi=120)
-    plt.close(fig)
-    return png
+    return success_bars([r["variant"] for r in rows], rows, png, ["#999", "#bbb"] + ["#55a868"] * (len(rows) - 2),
+                        f"success ({rows[0]['n_eval_episodes']} held-out seeds)",
+                        f"oracle residuals on the base of {run}")
 
 
 if __name__ == "__main__":
