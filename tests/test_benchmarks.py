@@ -193,7 +193,7 @@ def test_study_config_refuses_unknown_tasks_strategies_and_mismatched_presets(tm
     shipped = study.load_study(Path("configs/study.yaml"))
     shipped.validate()
     round0, jobs = study.study_jobs(shipped)
-    assert len(jobs) == 2 * 13 * 3 and len(round0) == 2 * 3  # every shipped arm (the residual's too) shares round 0
+    assert len(jobs) == 2 * 14 * 3 and len(round0) == 2 * 3  # every shipped arm (the residual's too) shares round 0
     assert {j.round0_from for j in jobs} == {j.run_dir for j in round0}
     good = json.loads(_tiny_study(tmp_path).read_text())
     own = dict(good, arms=[*good["arms"], {"name": "wide", "strategy": "bc", "overrides": ["--policy.dim_model=48"]}])
