@@ -22,7 +22,10 @@ def query_locations(run: Path) -> dict:
     import numpy as np
     import pandas as pd
 
-    episodes = pd.read_parquet(run / "dataset" / "meta" / "dagger_episodes.parquet")
+    table = run / "dataset" / "meta" / "dagger_episodes.parquet"
+    if not table.is_file():
+        raise SystemExit(f"{run}: no {table.relative_to(run)}; expected a `lerobot-dagger run` folder")
+    episodes = pd.read_parquet(table)
     success = dict(zip(episodes.episode_index, episodes.success, strict=True))
     sources = [json.loads(e)["query_of"] for e in episodes.extra if e and "query_of" in json.loads(e)]
     if not sources:

@@ -14,7 +14,8 @@ that base, and the differences between its rows say which part of the residual's
                               chunk (an open-loop head that predicts from the chunk's first observation);
   + half capped, re-planning  half the capped correction (a head of the right direction and half the size).
 
-H, max_residual and the push bound are `ResidualConfig`'s and `CRDAggerConfig`'s defaults. Success is over
+H (`n_action_steps`) and max_residual are the run's residual head settings (`train.residual`), the push bound its
+`cr_dagger` strategy's (`CRDAggerConfig`'s defaults for a run of another strategy). Success is over
 `--eval-episodes` held-out seeds of the run's seed (`eval_seeds`, Wilson 95% intervals), each episode until
 success or the scene's episode length.
 
@@ -100,18 +101,21 @@ def main(argv: list[str] | None = None) -> int:
 
     from lerobot_dagger.evaluate import eval_seeds, wilson_interval
     from lerobot_dagger.loop import load_config, read_progress
-    from lerobot_dagger.policies.residual.configuration_residual import ResidualConfig
     from lerobot_dagger.policy_runner import PolicyRunner
     from lerobot_dagger.strategies.cr_dagger import CRDAggerConfig
 
+    if args.eval_episodes < 1:
+        raise SystemExit(f"--eval-episodes={args.eval_episodes} is invalid; expected an integer >= 1")
+    base = read_progress(args.run).get("checkpoints", {}).get("0")
+    if not (args.run / "config.json").is_file() or base is None:
+        raise SystemExit(f"--run={args.run} is not a loop run with a finished round 0 (expected its config.json and a "
+                         f"round-0 checkpoint in progress.json)")
     torch.set_num_threads(args.threads)
     cfg = load_config(args.run / "config.json")
-    base = read_progress(args.run)["checkpoints"]["0"]
     out = args.out or args.run
     out.mkdir(parents=True, exist_ok=True)
-    horizon = ResidualConfig.__dataclass_fields__["n_action_steps"].default
-    cap = ResidualConfig.__dataclass_fields__["max_residual"].default
-    bound = CRDAggerConfig().push_bound()
+    horizon, cap = cfg.train.residual.n_action_steps, cfg.train.residual.max_residual
+    bound = (cfg.strategy if isinstance(cfg.strategy, CRDAggerConfig) else CRDAggerConfig()).push_bound()
     runners = {False: PolicyRunner(base), True: PolicyRunner(replanning_copy(base, horizon, args.run / "base_replan"))}
     env, expert = cfg.scene.make_env(), cfg.collection.expert.make(cfg.scene.task)
     seeds = eval_seeds(cfg.seed, args.eval_episodes)

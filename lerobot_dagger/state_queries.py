@@ -55,11 +55,32 @@ def load_states(root: Path, episode_index: int) -> list[SimState]:
                 for step, qpos, qvel, physics in zip(z["step"], z["qpos"], z["qvel"], z["physics"], strict=True)]
 
 
+def label_count(n_states: int, fraction: float) -> int:
+    """The frames a round labels: ⌈fraction · n_states⌉, at least 1 when there are states, at most n_states."""
+    return min(n_states, max(1, math.ceil(fraction * n_states))) if n_states else 0
+
+
 def query_count(n_states: int, fraction: float, span: int = 1) -> int:
     """The queries of `span` labelled frames each that label ⌈fraction · n_states⌉ frames: ⌈⌈fraction · n_states⌉ /
     span⌉ (at least 1 when there are states)."""
-    frames = min(n_states, max(1, math.ceil(fraction * n_states))) if n_states else 0
-    return -(-frames // span)
+    return -(-label_count(n_states, fraction) // span)
+
+
+def _flat_frames(per_episode: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The frames of all episodes concatenated (episodes in order, then frames): the episode and frame of each."""
+    if not per_episode:
+        return np.zeros(0, int), np.zeros(0, int)
+    return (np.concatenate([np.full(len(a), i) for i, a in enumerate(per_episode)]),
+            np.concatenate([np.arange(len(a)) for a in per_episode]))
+
+
+def _by_score(scores: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`_flat_frames(scores)` and the flat indices of the finite scores in descending score order (ties: the earlier
+    frame first)."""
+    flat = np.concatenate([np.asarray(s, np.float64) for s in scores]) if scores else np.zeros(0)
+    owner, frame = _flat_frames(scores)
+    finite = np.flatnonzero(np.isfinite(flat))
+    return owner, frame, finite[np.argsort(-flat[finite], kind="stable")]
 
 
 def select_top(scores: list[np.ndarray], fraction: float, span: int = 1) -> list[tuple[int, int]]:
@@ -68,14 +89,11 @@ def select_top(scores: list[np.ndarray], fraction: float, span: int = 1) -> list
     `span` labelled frames each (1: a query is its frame), ⌈fraction · N⌉ labels in all. A query's frames
     `[f, f + span)` overlap no other's: a frame within `span` of a chosen one in its episode is passed over, so
     doubtful stretches get one chunk, not a chunk per frame."""
-    flat = np.concatenate([np.asarray(s, np.float64) for s in scores]) if scores else np.zeros(0)
-    owner = np.concatenate([np.full(len(s), i) for i, s in enumerate(scores)]) if scores else np.zeros(0, int)
-    frame = np.concatenate([np.arange(len(s)) for s in scores]) if scores else np.zeros(0, int)
-    finite = np.flatnonzero(np.isfinite(flat))
-    count = query_count(len(flat), fraction, span)
+    owner, frame, ranked = _by_score(scores)
+    count = query_count(len(owner), fraction, span)
     blocked = _Blocked(owner, span)
     picks = []
-    for i in finite[np.argsort(-flat[finite], kind="stable")]:
+    for i in ranked:
         if len(picks) == count:
             break
         if not blocked.taken(i):
@@ -93,22 +111,15 @@ def select_onsets(scores: list[np.ndarray], fraction: float, span: int = 1) -> l
     Queries are taken by their rank in their episode (every episode's first, then every second, ...), within a rank
     by descending score at the query's frame (ties: the earlier episode), until the count is reached. Queries of one
     episode are at least `span` apart, so their chunks never overlap."""
-    flat = np.concatenate([np.asarray(s, np.float64) for s in scores]) if scores else np.zeros(0)
-    finite = np.flatnonzero(np.isfinite(flat))
-    labels = min(len(flat), max(1, math.ceil(fraction * len(flat)))) if len(flat) else 0
-    doubtful = np.zeros(len(flat), bool)
-    doubtful[finite[np.argsort(-flat[finite], kind="stable")][:labels]] = True
-    candidates, start = [], 0
-    for e, episode_scores in enumerate(scores):
-        frames = np.flatnonzero(doubtful[start:start + len(episode_scores)])
-        start += len(episode_scores)
-        covered, rank = 0, 0
-        for f in frames:
-            if f >= covered:
-                candidates.append((rank, -float(episode_scores[f]), e, int(f)))
-                rank, covered = rank + 1, f + span
+    owner, frame, ranked = _by_score(scores)
+    doubtful = np.sort(ranked[:label_count(len(owner), fraction)])  # flat order: by episode, then by frame
+    candidates, covered, rank = [], {}, {}
+    for e, f in zip(owner[doubtful].tolist(), frame[doubtful].tolist(), strict=True):
+        if f >= covered.get(e, 0):
+            candidates.append((rank.get(e, 0), -float(scores[e][f]), e, f))
+            rank[e], covered[e] = rank.get(e, 0) + 1, f + span
     candidates.sort()
-    return [(e, f) for _, _, e, f in candidates[:query_count(len(flat), fraction, span)]]
+    return [(e, f) for _, _, e, f in candidates[:query_count(len(owner), fraction, span)]]
 
 
 def select_uniform(eligible: list[np.ndarray], count: int, rng: np.random.Generator,
@@ -118,8 +129,7 @@ def select_uniform(eligible: list[np.ndarray], count: int, rng: np.random.Genera
     cannot hold `count`). Frames are drawn from all those still free; a draw that is not eligible, or falls inside a
     chosen query's span, is drawn again from the frames still free (so the draws are those of an all-eligible round
     whenever none lands on an ineligible frame)."""
-    owner = np.concatenate([np.full(len(e), i) for i, e in enumerate(eligible)]) if eligible else np.zeros(0, int)
-    frame = np.concatenate([np.arange(len(e)) for e in eligible]) if eligible else np.zeros(0, int)
+    owner, frame = _flat_frames(eligible)
     ok = np.concatenate([np.asarray(e, bool) for e in eligible]) if eligible else np.zeros(0, bool)
     blocked = _Blocked(owner, span)
     picks: list[tuple[int, int]] = []

@@ -104,6 +104,11 @@ def test_residual_benchmark_arms_share_the_data_rows_and_plot(tmp_path, capsys):
     replan = json.loads((out / "finetune" / "base_replan" / "config.json").read_text())
     assert replan["n_action_steps"] == oracle[0]["horizon"]  # the composite's schedule, on a copy of the base
     assert (tmp_path / "h" / "residual_headroom_2.png").stat().st_size > 0
+    with pytest.raises(SystemExit, match="is not a loop run with a finished round 0"):
+        headroom.main(["--run", str(tmp_path / "nothing"), "--out", str(tmp_path / "h2")])
+    with pytest.raises(SystemExit, match="--eval-episodes=0 is invalid"):
+        headroom.main(["--run", str(out / "finetune"), "--eval-episodes", "0", "--out", str(tmp_path / "h2")])
+    assert not (tmp_path / "h2").exists()  # refused before anything is written
 
 
 def test_residual_headroom_corrections_are_the_clipped_capped_and_halved_expert_delta():
@@ -131,6 +136,8 @@ def test_query_locations_names_each_query_s_source_rollout_and_frame(tmp_path, c
     assert summary["median_frame"] == np.median([s["frame_index"] for s in sources])
     assert summary["frames_lt_100"] == 1.0  # 20-step rollouts
     assert _script("query_locations").main([str(out)]) == 0 and str(out) in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="expected a `lerobot-dagger run` folder"):
+        _script("query_locations").query_locations(tmp_path)
 
 
 def test_expert_quality_counts_an_object_thrown_out_of_reach_as_unrecoverable():
