@@ -12,7 +12,10 @@ that base, and the differences between its rows say which part of the residual's
   + capped, re-planning       the same on the composite's schedule;
   + capped, held              the capped correction computed at each H-step chunk's first state and held for the
                               chunk (an open-loop head that predicts from the chunk's first observation);
-  + half capped, re-planning  half the capped correction (a head of the right direction and half the size).
+  + half capped, re-planning  half the capped correction (a head of the right direction and half the size);
+  + capped, arms only         per step, the capped correction on the arm joints, the grippers left to the base;
+  + capped, grippers only     per step, the capped correction on the two grippers, the joints left to the base
+                              (which part of the action carries the headroom).
 
 H (`n_action_steps`) and max_residual are the run's residual head settings (`train.residual`), the push bound its
 `cr_dagger` strategy's (`CRDAggerConfig`'s defaults for a run of another strategy). Success is over
@@ -41,30 +44,39 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).parent))
 from residual import replanning_copy, success_bars  # noqa: E402  (a sibling benchmark's helpers)
 
-# name → (re-plan every H, correction kind, held for the chunk)
+# name → (re-plan every H, correction kind, held for the chunk, the dimensions corrected: None = all)
 VARIANTS = {
-    "base": (False, None, False),
-    "base, re-planning every H": (True, None, False),
-    "+ push": (False, "push", False),
-    "+ capped": (False, "capped", False),
-    "+ capped, re-planning": (True, "capped", False),
-    "+ capped, held": (True, "capped", True),
-    "+ half capped, re-planning": (True, "half", False),
+    "base": (False, None, False, None),
+    "base, re-planning every H": (True, None, False, None),
+    "+ push": (False, "push", False, None),
+    "+ capped": (False, "capped", False, None),
+    "+ capped, re-planning": (True, "capped", False, None),
+    "+ capped, held": (True, "capped", True, None),
+    "+ half capped, re-planning": (True, "half", False, None),
+    "+ capped, arms only": (False, "capped", False, "arms"),
+    "+ capped, grippers only": (False, "capped", False, "grippers"),
 }
 
 
-def correction(kind: str, label, action, bound, cap: float):
-    """(14,) the oracle head's output at one state: `label` the expert's action, `action` the base's."""
+def correction(kind: str, label, action, bound, cap: float, dims: str | None = None):
+    """(14,) the oracle head's output at one state: `label` the expert's action, `action` the base's; `dims`
+    "arms" / "grippers" zeroes it on the other part of the action (None: every dimension)."""
     import numpy as np
+
+    from lerobot_dagger.schema import ARM_JOINT_DIMS, GRIPPER_DIMS
 
     delta = np.asarray(label, dtype=np.float64) - np.asarray(action, dtype=np.float64)
     if kind == "push":
-        return np.clip(delta, -bound, bound)
-    capped = cap * np.tanh(delta / cap)
-    return capped if kind == "capped" else 0.5 * capped
+        out = np.clip(delta, -bound, bound)
+    else:
+        capped = cap * np.tanh(delta / cap)
+        out = capped if kind == "capped" else 0.5 * capped
+    if dims is not None:
+        out[list(GRIPPER_DIMS if dims == "arms" else ARM_JOINT_DIMS)] = 0.0
+    return out
 
 
-def success_rate(runner, env, expert, seeds, kind, held: bool, horizon: int, bound, cap: float,
+def success_rate(runner, env, expert, seeds, kind, held: bool, dims: str | None, horizon: int, bound, cap: float,
                  episode_length: int, desc: str) -> int:
     """Successes of the base `runner` plus the oracle correction `kind` (None: none) over `seeds`."""
     import numpy as np
@@ -80,7 +92,7 @@ def success_rate(runner, env, expert, seeds, kind, held: bool, horizon: int, bou
             action = runner.act(obs)
             if kind is not None:
                 if not held or t % horizon == 0:
-                    kept = correction(kind, expert.act(sim.get_state()), action, bound, cap)
+                    kept = correction(kind, expert.act(sim.get_state()), action, bound, cap, dims)
                 action = (action + kept).astype(np.float32)
             obs, _, _, truncated, info = env.step(action)
             if info["is_success"] or truncated:
@@ -121,8 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     seeds = eval_seeds(cfg.seed, args.eval_episodes)
 
     rows = []
-    for name, (replan, kind, held) in VARIANTS.items():
-        k = success_rate(runners[replan], env, expert, seeds, kind, held, horizon, bound, cap,
+    for name, (replan, kind, held, dims) in VARIANTS.items():
+        k = success_rate(runners[replan], env, expert, seeds, kind, held, dims, horizon, bound, cap,
                          cfg.scene.episode_length, name)
         low, high = wilson_interval(k, len(seeds))
         rows.append({"variant": name, "successes": k, "n_eval_episodes": len(seeds), "success_rate": k / len(seeds),

@@ -111,7 +111,7 @@ def test_residual_benchmark_arms_share_the_data_rows_and_plot(tmp_path, capsys):
     assert not (tmp_path / "h2").exists()  # refused before anything is written
 
 
-def test_residual_headroom_corrections_are_the_clipped_capped_and_halved_expert_delta():
+def test_residual_headroom_corrections_are_the_clipped_capped_halved_and_masked_expert_delta():
     headroom = _script("residual_headroom")
     bound = np.r_[np.full(6, 0.05), 0.2, np.full(6, 0.05), 0.2]
     label, action = np.linspace(-1, 1, 14), np.zeros(14)
@@ -120,6 +120,10 @@ def test_residual_headroom_corrections_are_the_clipped_capped_and_halved_expert_
     assert np.all(np.abs(capped) < 0.4) and np.all(np.sign(capped) == np.sign(label))
     np.testing.assert_allclose(capped[6], 0.4 * np.tanh(label[6] / 0.4))
     np.testing.assert_allclose(headroom.correction("half", label, action, bound, 0.4), capped / 2)
+    arms = headroom.correction("capped", label, action, bound, 0.4, "arms")
+    grippers = headroom.correction("capped", label, action, bound, 0.4, "grippers")
+    assert np.all(arms[[6, 13]] == 0) and np.all(grippers[[0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12]] == 0)
+    np.testing.assert_allclose(arms + grippers, capped)
 
 
 def test_query_locations_names_each_query_s_source_rollout_and_frame(tmp_path, capsys):

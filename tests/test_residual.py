@@ -127,6 +127,42 @@ def test_zero_init_composite_equals_the_base_and_base_actions_agree_with_the_rec
         torch.testing.assert_close(policy.predict_action_chunk(_obs(frame)), chunk[:, : policy.config.horizon])
 
 
+def test_a_head_on_some_dimensions_keeps_the_base_action_on_the_others(residual_run):
+    """`corrected_dims`: outside them the composite is the base exactly and the loss counts nothing, whatever the
+    head's weights or the labels say; inside them the head acts as without the option."""
+    base, _ = _checkpoints(residual_run)
+    arms = list(schema.ARM_JOINT_DIMS)
+    masked = ACTResidualPolicy(ACTResidualConfig(base_path=str(base), hidden_dims=[8], corrected_dims=arms,
+                                                 device="cpu"))
+    full = ACTResidualPolicy(ACTResidualConfig(base_path=str(base), hidden_dims=[8], device="cpu"))
+    torch.manual_seed(0)
+    for p in masked.head.parameters():
+        torch.nn.init.normal_(p, std=0.5)
+    full.head.load_state_dict(masked.head.state_dict())
+    frame = data_frames(residual_run / "dataset").iloc[7]
+    chunk, _ = masked.base_chunk(_obs(frame))
+    composite, unmasked = masked.predict_action_chunk(_obs(frame)), full.predict_action_chunk(_obs(frame))
+    grippers = list(schema.GRIPPER_DIMS)
+    assert torch.equal(composite[..., grippers], chunk[..., grippers])
+    torch.testing.assert_close(composite[..., arms], unmasked[..., arms])
+    assert (composite[..., arms] - chunk[..., arms]).abs().min() > 0
+    # a label off on the grippers only: no loss there, however far off
+    batch = {k: v.expand(2, -1) for k, v in _obs(frame).items()}
+    masked.eval()
+    with torch.no_grad():
+        pred = masked.predict_action_chunk(batch)
+    far = pred.clone()
+    far[..., grippers] += 5.0
+    for label in (pred, far):
+        loss, _ = masked.forward({**batch, "action": label, schema.INTERVENTION: torch.ones(2, 1, dtype=torch.bool)})
+        assert loss.item() == pytest.approx(masked.config.l2_weight * float(
+            (((pred - chunk) / masked.action_std) ** 2).sum() / (2 * masked.config.horizon * len(arms))), rel=1e-4)
+    with pytest.raises(ConfigError, match=r"corrected_dims=\[3, 14\] is invalid: \[14\] outside the base's 14"):
+        ACTResidualPolicy(ACTResidualConfig(base_path=str(base), corrected_dims=[3, 14], device="cpu"))
+    with pytest.raises(ConfigError, match=r"corrected_dims=\[2, 2\] is invalid; expected a non-empty list"):
+        ACTResidualConfig(corrected_dims=[2, 2], device="cpu")
+
+
 def test_targets_are_zero_where_nothing_was_corrected():
     action, base = torch.randn(4, 5, 14), torch.randn(4, 5, 14)
     corrected = torch.tensor([[True], [False], [True], [False]])

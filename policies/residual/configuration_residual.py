@@ -57,6 +57,9 @@ class ResidualConfig(PreTrainedConfig):
     l2_weight: float = 1e-3
     # Soft cap on each residual component: max_residual * tanh(r / max_residual) (the reference caps at 0.4 rad).
     max_residual: float = 0.4
+    # Action dimensions the head corrects (None: all); the others keep the base's action exactly and carry no loss
+    # (e.g. ALOHA's arm joints, leaving the grippers' open / close decisions to the base).
+    corrected_dims: list[int] | None = None
     # AdamW learning rate of the head (its optimizer preset).
     optimizer_lr: float = 3e-4
     # AdamW weight decay of the head.
@@ -85,6 +88,11 @@ class ResidualConfig(PreTrainedConfig):
             ("max_residual", self.max_residual, self.max_residual > 0.0, "a float > 0 (base action units)"),
             ("optimizer_lr", self.optimizer_lr, self.optimizer_lr > 0.0, "a float > 0"),
         ]
+        if self.corrected_dims is not None:
+            dims = self.corrected_dims
+            checks.append(("corrected_dims", dims, len(dims) > 0 and len(set(dims)) == len(dims)
+                           and all(isinstance(d, int) and d >= 0 for d in dims),
+                           "a non-empty list of distinct action indices >= 0, or None for all"))
         for name, value, ok, expected in checks:
             if not ok:
                 raise ConfigError(f"{self.type}.{name}={value!r} is invalid; expected {expected}")

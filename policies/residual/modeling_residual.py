@@ -11,7 +11,8 @@ Training targets (raw action units, per frame t of the batch and step k of its a
     target_k = 0                                  elsewhere (CR-DAgger's zero-residual labels),
 with the base chunk recomputed from the frame's observation at training time (the same function the composite
 uses at inference, so training and inference see the same base input). The flag is the frame's own: a window that
-starts before a correction's onset is all zeros. Padded steps (past the episode's end) do not count. Loss: mean
+starts before a correction's onset is all zeros. Action dimensions outside `corrected_dims` have residual and target 0
+(the composite keeps the base's action there) and do not count; nor do padded steps (past the episode's end). Loss: mean
 squared error in base-normalized units (action / base action std) + `l2_weight` × the mean squared residual.
 """
 
@@ -107,8 +108,11 @@ class ResidualPolicy(PreTrainedPolicy):
             raise ConfigError(f"the base at {config.base_path} has no state / environment-state input for the head")
         self.action_dim = base_cfg.output_features[ACTION].shape[0]
         self.register_buffer("action_std", _action_std(base.preprocessor), persistent=False)
-        # The head's output in base-std units → tanh's argument of the soft cap, in one multiplication.
+        self.register_buffer("dim_mask", self._dim_mask(config), persistent=False)
+        # The head's output in base-std units → tanh's argument of the soft cap, in one multiplication; the cap is
+        # 0 on the dimensions the head does not correct.
         self.register_buffer("cap_scale", self.action_std / config.max_residual, persistent=False)
+        self.register_buffer("cap", config.max_residual * self.dim_mask, persistent=False)
         in_dim = sum(base_cfg.input_features[k].shape[0] for k in self.vector_keys)
         if config.use_effort:
             in_dim += self._effort_normalization(config, dataset_stats)
@@ -116,6 +120,19 @@ class ResidualPolicy(PreTrainedPolicy):
             in_dim += config.horizon * self.action_dim
         self.head = residual_mlp(in_dim, list(config.hidden_dims), config.horizon * self.action_dim, config.dropout)
         self.reset()
+
+    def _dim_mask(self, config: ResidualConfig) -> Tensor:
+        """(A,) 1.0 on the action dimensions the head corrects (`corrected_dims`; all when None), 0.0 elsewhere."""
+        if config.corrected_dims is None:
+            return torch.ones(self.action_dim)
+        outside = [d for d in config.corrected_dims if d >= self.action_dim]
+        if outside:
+            raise ConfigError(f"{config.type}.corrected_dims={config.corrected_dims} is invalid: {outside} outside "
+                              f"the base's {self.action_dim} action dimensions; expected indices in "
+                              f"[0, {self.action_dim})")
+        mask = torch.zeros(self.action_dim)
+        mask[list(config.corrected_dims)] = 1.0
+        return mask
 
     def _effort_normalization(self, config: ResidualConfig, dataset_stats) -> int:
         """Register the effort input's mean / std (saved with the head: the base never saw effort); its size."""
@@ -159,7 +176,7 @@ class ResidualPolicy(PreTrainedPolicy):
         return chunk.to(device), normalized
 
     def residual(self, normalized: dict[str, Tensor], base_chunk: Tensor, effort: Tensor | None = None) -> Tensor:
-        """(B, horizon, A) residual in raw action units, soft-capped at ±`max_residual`.
+        """(B, horizon, A) residual in raw action units, soft-capped at ±`max_residual`, 0 outside `corrected_dims`.
 
         `normalized`: the base preprocessor's output (the base's inputs, normalized by its stats); `base_chunk`:
         (B, >= horizon, A) raw base actions (its first `horizon` are read); `effort`: the raw `observation.effort`
@@ -174,7 +191,7 @@ class ResidualPolicy(PreTrainedPolicy):
         if cfg.use_base_action:
             parts.append((base_chunk[:, : cfg.horizon] / self.action_std).flatten(1))
         out = self.head(torch.cat(parts, dim=-1)).view(-1, cfg.horizon, self.action_dim)
-        return cfg.max_residual * torch.tanh(out * self.cap_scale)  # max_residual * tanh(out * std / max_residual)
+        return self.cap * torch.tanh(out * self.cap_scale)  # max_residual * tanh(out * std / max_residual), masked
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         cfg = self.config
@@ -189,10 +206,10 @@ class ResidualPolicy(PreTrainedPolicy):
                     f"train on label − base on every frame"
                 )
             corrected = batch[INTERVENTION]
-        target = residual_targets(batch[ACTION], base, corrected)
+        target = residual_targets(batch[ACTION], base, corrected) * self.dim_mask
         valid = ~batch.get(f"{ACTION}_is_pad", torch.zeros(target.shape[:2], dtype=torch.bool)).to(target.device)
         weight = valid[..., None].float()
-        count = weight.sum().clamp_min(1.0) * self.action_dim
+        count = weight.sum().clamp_min(1.0) * self.dim_mask.sum()
         mse = ((((pred - target) / self.action_std) ** 2) * weight).sum() / count
         l2 = (((pred / self.action_std) ** 2) * weight).sum() / count
         loss = mse + cfg.l2_weight * l2
