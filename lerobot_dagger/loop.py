@@ -61,6 +61,7 @@ from lerobot_dagger.plots import RUN_FIGURE, plot_runs
 from lerobot_dagger.provenance import INFO, atomic_write_bytes, read_episode_table, write_info_backup
 from lerobot_dagger.recovery import recover
 from lerobot_dagger.rerun_logging import LiveView
+from lerobot_dagger.schema import ACTION_DIM
 from lerobot_dagger.strategies import BCConfig, DAggerConfig, GatedConfig, StrategyConfig
 from lerobot_dagger.training import train_policy
 
@@ -136,6 +137,10 @@ class RunConfig:
             if self.train.residual.type != expected:
                 raise ConfigError(f"train.residual.type={self.train.residual.type!r} is invalid for policy.type="
                                   f"{self.policy.type!r}; expected {expected!r} (--train.mode=residual)")
+            dims = getattr(self.train.residual, "corrected_dims", None) or []
+            if any(d >= ACTION_DIM for d in dims):  # the head refuses it too, but only when round 1 trains
+                raise ConfigError(f"train.residual.corrected_dims={dims} is invalid; expected indices of the scenes' "
+                                  f"{ACTION_DIM} action dimensions, in [0, {ACTION_DIM})")
             if self.strategy.doubt_settings is not None:
                 raise ConfigError(f"strategy.type={self.strategy.type!r} estimates doubt from the policy's dropout or "
                                   f"ensemble, which a residual head on a frozen base does not have; "

@@ -220,6 +220,9 @@ def test_residual_mode_refuses_a_mismatched_head_type(tmp_path):
     cfg.train.residual = DiffusionResidualConfig(device="cpu")
     with pytest.raises(ConfigError, match="train.residual.type='diffusion_residual' is invalid for policy.type='act'"):
         cfg.validate()
+    cfg.train.residual = ACTResidualConfig(corrected_dims=[0, 14], device="cpu")
+    with pytest.raises(ConfigError, match=r"train.residual.corrected_dims=\[0, 14\] is invalid; expected indices"):
+        cfg.validate()  # at the start of the run, not at round 1's training
 
 
 def test_a_residual_on_a_diffusion_base(dataset_root, tmp_path):
